@@ -1,0 +1,1 @@
+"""CLEAR Study web layer and command-line interface."""

@@ -1,0 +1,122 @@
+"""Statistics of learning curves: AUC, bootstrap CIs, ANOVA with Tukey HSD, mirror tests.
+
+Pure functions over arrays, in the style of rliable: a learning-curve array has
+shape ``(n_runs, n_episodes)`` and holds episode returns (sum of rewards).
+Everything random takes a seed. Statistics that are undefined for the data
+(one run, or every value equal) are returned as ``None`` rather than NaN so
+that they serialise to JSON ``null``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import scipy.integrate
+import scipy.stats
+
+#: Bootstrap resamples used for every AUC confidence interval.
+BOOTSTRAP_RESAMPLES = 10_000
+
+
+def auc(returns: np.ndarray) -> np.ndarray:
+    """Area under each learning curve by the composite trapezoidal rule (Section V-A).
+
+    ``returns`` has shape ``(..., n_episodes)``; episodes are 1 apart, so the
+    result (shape ``(...)``) is in reward units × episodes.
+    """
+    returns = np.asarray(returns, dtype=np.float64)
+    if returns.shape[-1] < 2:
+        raise ValueError("the AUC needs at least 2 episodes")
+    return scipy.integrate.trapezoid(returns, dx=1.0, axis=-1)
+
+
+def bootstrap_mean_ci(values: np.ndarray, seed: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Percentile-bootstrap CI of the mean of ``values`` (shape ``(n,)``).
+
+    The percentile method is used because BCa is undefined when all values are
+    equal (as they are for a learner that never reaches the goal). One value
+    gives the degenerate interval ``(v, v)``.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 1 or values.size == 0:
+        raise ValueError("bootstrap_mean_ci needs a non-empty 1-D array")
+    if values.size == 1 or np.all(values == values[0]):
+        return float(values[0]), float(values[0])
+    result = scipy.stats.bootstrap(
+        (values,),
+        np.mean,
+        n_resamples=BOOTSTRAP_RESAMPLES,
+        confidence_level=confidence,
+        method="percentile",
+        vectorized=True,
+        rng=np.random.default_rng(seed),
+    )
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def mean_curve_band(returns: np.ndarray, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-episode mean and Student-t CI of the mean, for Fig. 4-style plots.
+
+    ``returns`` has shape ``(n_runs, n_episodes)``; returns ``(mean, low, high)``
+    each of shape ``(n_episodes,)``. With one run the band collapses onto the mean.
+    """
+    returns = np.asarray(returns, dtype=np.float64)
+    mean = returns.mean(axis=0)
+    n = returns.shape[0]
+    if n < 2:
+        return mean, mean.copy(), mean.copy()
+    half = scipy.stats.t.ppf(0.5 + confidence / 2, df=n - 1) * returns.std(axis=0, ddof=1) / math.sqrt(n)
+    return mean, mean - half, mean + half
+
+
+def _finite_or_none(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _testable(groups: Sequence[np.ndarray]) -> bool:
+    """ANOVA and Tukey need ≥2 groups, ≥2 values each, and some within-group spread."""
+    return len(groups) >= 2 and all(len(g) >= 2 for g in groups) and any(np.ptp(g) > 0 for g in groups)
+
+
+def anova_p(groups: Sequence[np.ndarray]) -> float | None:
+    """One-way ANOVA p-value (scipy.stats.f_oneway) across ``groups`` of AUCs, or None if undefined."""
+    groups = [np.asarray(g, dtype=np.float64) for g in groups]
+    if not _testable(groups):
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return _finite_or_none(scipy.stats.f_oneway(*groups).pvalue)
+
+
+def tukey_pairs(groups: Mapping[str, np.ndarray]) -> dict[str, float | None]:
+    """Tukey HSD p-value (scipy.stats.tukey_hsd) of every pair of named groups.
+
+    Keys are ``"A vs B"`` with A before B in the mapping's order; values are
+    None when the test is undefined for the data.
+    """
+    names = list(groups)
+    arrays = [np.asarray(groups[n], dtype=np.float64) for n in names]
+    pairs = [(i, j) for i in range(len(names)) for j in range(i + 1, len(names))]
+    if not _testable(arrays):
+        return {f"{names[i]} vs {names[j]}": None for i, j in pairs}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pvalues = scipy.stats.tukey_hsd(*arrays).pvalue
+    return {f"{names[i]} vs {names[j]}": _finite_or_none(pvalues[i, j]) for i, j in pairs}
+
+
+def welch_p(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Two-sided Welch t-test p-value (unequal variances) of two AUC samples, or None if undefined."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if len(a) < 2 or len(b) < 2:
+        return None
+    if np.ptp(a) == 0 and np.ptp(b) == 0:
+        return 1.0 if a[0] == b[0] else 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return _finite_or_none(scipy.stats.ttest_ind(a, b, equal_var=False).pvalue)

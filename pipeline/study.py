@@ -1,0 +1,182 @@
+"""One study definition for the server, the renderer and the pipeline.
+
+A study is loaded from a TOML file (default: ``pipeline/studies/paper.toml``, the
+paper's human study). Its :meth:`StudyDefinition.labelled_actions` are the
+actions participants label, one per step of each path, in clip order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from pipeline.actions import ACTIONS, action_between
+
+Cell = tuple[int, int]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class StudyObject(_Frozen):
+    name: str = Field(min_length=1, description="what participants call it, e.g. 'blue cube'")
+    rgba: tuple[float, float, float, float] = Field(description="colour in [0, 1]")
+
+
+class StudyPath(_Frozen):
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_-]+$")
+    cells: tuple[Cell, ...] = Field(min_length=2, description="visited cells, start first")
+
+
+class StudyTexts(_Frozen):
+    consent: str
+    instructions: str = Field(description="'{told_object}' is replaced by the told goal's name")
+    completion: str = "Thank you!"
+
+
+class StudyPlatforms(_Frozen):
+    prolific_completion_code: str = Field(default="CLEAR", pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    one_session_per_worker: bool = True
+
+
+class StudyDefinition(_Frozen):
+    """A human-feedback study: a grid over the table, two objects and the clips' paths."""
+
+    id: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    title: str
+    grid_size: int = Field(ge=2, le=50)
+    start: Cell
+    goal: Cell
+    distractor: Cell
+    steps_per_episode: int = Field(ge=1, description="episode length of the pretraining task")
+    told_goal: Literal["distractor", "goal"] = "distractor"
+    allow_not_sure: bool = False
+    objects: dict[Literal["goal", "distractor"], StudyObject]
+    paths: tuple[StudyPath, ...] = Field(min_length=1)
+    texts: StudyTexts
+    platforms: StudyPlatforms = StudyPlatforms()
+
+    @model_validator(mode="after")
+    def _check(self) -> "StudyDefinition":
+        n = self.grid_size
+        for label, cell in (("start", self.start), ("goal", self.goal), ("distractor", self.distractor)):
+            _check_cell(cell, n, label)
+        if self.goal == self.distractor:
+            raise ValueError("goal and distractor must be different cells")
+        if set(self.objects) != {"goal", "distractor"}:
+            raise ValueError("objects must define exactly 'goal' and 'distractor'")
+        names = [p.name for p in self.paths]
+        if len(set(names)) != len(names):
+            raise ValueError("path names must be unique")
+        for p in self.paths:
+            for c in p.cells:
+                _check_cell(c, n, f"path {p.name!r} cell")
+            for a, b in zip(p.cells, p.cells[1:]):
+                action_between(a, b)  # raises ValueError naming the cells
+        return self
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def told_object(self) -> StudyObject:
+        return self.objects[self.told_goal]
+
+    def instructions_text(self) -> str:
+        return self.texts.instructions.replace("{told_object}", self.told_object.name)
+
+    def labelled_actions(self) -> list["LabelledAction"]:
+        """Every action participants label, in clip order: one per step of each path."""
+        out = []
+        for clip, p in enumerate(self.paths):
+            for step, (a, b) in enumerate(zip(p.cells, p.cells[1:])):
+                act = action_between(a, b)
+                out.append(
+                    LabelledAction(
+                        clip=clip,
+                        path=p.name,
+                        step=step,
+                        state=a,
+                        action=act,
+                        action_name=ACTIONS[act],
+                        next_state=b,
+                        oracle_good=closer_manhattan(a, b, self.goal),
+                        told_good=closer_manhattan(a, b, self.objects_cell(self.told_goal)),
+                    )
+                )
+        return out
+
+    def objects_cell(self, which: Literal["goal", "distractor"]) -> Cell:
+        return self.goal if which == "goal" else self.distractor
+
+    def digest(self) -> str:
+        """SHA-256 of the canonical JSON of this definition (keys sorted)."""
+        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class LabelledAction:
+    """One action of one clip that participants label.
+
+    ``oracle_good`` is the ground truth: the move brings the gripper closer to the
+    true goal in Manhattan distance (the clips move cardinally). ``told_good`` is the
+    same test toward the object participants were told is the goal.
+    """
+
+    clip: int
+    path: str
+    step: int
+    state: Cell
+    action: int
+    action_name: str
+    next_state: Cell
+    oracle_good: bool
+    told_good: bool
+
+
+def closer_manhattan(cell: Cell, next_cell: Cell, target: Cell) -> bool:
+    """True iff ``next_cell`` is strictly closer to ``target`` than ``cell`` (L1)."""
+
+    def d(c: Cell) -> int:
+        return abs(c[0] - target[0]) + abs(c[1] - target[1])
+
+    return d(next_cell) < d(cell)
+
+
+def _check_cell(cell: Cell, n: int, label: str) -> None:
+    x, y = cell
+    if not (0 <= x < n and 0 <= y < n):
+        raise ValueError(f"{label} {tuple(cell)} is outside the {n}x{n} grid")
+
+
+def default_study_path() -> Path:
+    return Path(str(resources.files("pipeline") / "studies" / "paper.toml"))
+
+
+def load_study(path: str | Path | None = None) -> StudyDefinition:
+    """Load and validate a study TOML file; ``None`` loads the paper's study.
+
+    Raises ValueError with a one-line message on a missing, unreadable or invalid file.
+    """
+    p = Path(path) if path is not None else default_study_path()
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"study file not found: {p}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"cannot read study file {p}: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"study file {p} is not valid TOML: {e}") from None
+    try:
+        return StudyDefinition.model_validate(data)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"]) or "study"
+        raise ValueError(f"study file {p}: {where}: {first['msg']}") from None

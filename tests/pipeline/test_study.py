@@ -1,0 +1,102 @@
+"""The one study definition shared by the server, the renderer and the pipeline."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+from pipeline.actions import ACTIONS, DELTAS, action_between
+from pipeline.study import closer_manhattan, default_study_path, load_study
+
+PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
+
+
+def test_paper_study_matches_section_iv_b():
+    s = load_study()
+    assert (s.grid_size, s.start, s.goal, s.distractor) == (6, (0, 2), (2, 1), (2, 3))
+    assert [p.cells for p in s.paths] == [
+        ((0, 2), (0, 1), (1, 1), (2, 1)),
+        ((0, 2), (1, 2), (2, 2), (2, 1)),
+        ((0, 2), (0, 3), (1, 3), (2, 3)),
+        ((0, 2), (1, 2), (2, 2), (2, 3)),
+    ]
+    assert s.told_goal == "distractor" and "blue" in s.told_object.name
+    assert s.steps_per_episode == 7
+
+
+def test_labelled_actions_and_ground_truth():
+    acts = load_study().labelled_actions()
+    assert len(acts) == 12
+    assert [(a.clip, a.step) for a in acts] == [(c, k) for c in range(4) for k in range(3)]
+    # Only the first step of path 3 and the last step of path 4 move away from the true goal.
+    bad = [(a.clip, a.step) for a in acts if not a.oracle_good]
+    assert bad == [(2, 0), (3, 2)]
+    # A participant who labels perfectly by the blue distractor is right on 8 of 12.
+    assert sum(a.oracle_good == a.told_good for a in acts) == 8
+    for a in acts:
+        assert tuple(DELTAS[a.action]) == (a.next_state[0] - a.state[0], a.next_state[1] - a.state[1])
+        assert a.action_name == ACTIONS[a.action]
+
+
+def test_closer_manhattan():
+    assert closer_manhattan((0, 2), (0, 1), (2, 1))
+    assert not closer_manhattan((0, 2), (0, 3), (2, 1))
+    assert not closer_manhattan((2, 1), (2, 1), (2, 1))
+
+
+def test_action_between_rejects_non_neighbours():
+    assert action_between((1, 1), (2, 2)) == ACTIONS.index("NE")
+    with pytest.raises(ValueError, match="not neighbours"):
+        action_between((0, 0), (2, 0))
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "study.toml"
+    p.write_text(text)
+    return p
+
+
+def test_designer_changes_the_study_in_the_file(tmp_path):
+    text = default_study_path().read_text().replace("distractor = [2, 3]", "distractor = [3, 3]")
+    text = text.replace("cells = [[0, 2], [0, 3], [1, 3], [2, 3]]", "cells = [[0, 2], [1, 3], [2, 3], [3, 3]]")
+    s = load_study(_write(tmp_path, text))
+    assert s.distractor == (3, 3)
+    assert s.digest() != load_study().digest()
+
+
+@pytest.mark.parametrize(
+    "old,new,message",
+    [
+        ("goal = [2, 1]", "goal = [9, 1]", "outside the 6x6 grid"),
+        ("cells = [[0, 2], [0, 1], [1, 1], [2, 1]]", "cells = [[0, 2], [2, 1]]", "not neighbours"),
+        ("grid_size = 6", "grid_size = 'six'", "grid_size"),
+        ("goal = [2, 1]", "goal = [2, 3]", "different cells"),
+    ],
+)
+def test_invalid_study_files_give_one_line_errors(tmp_path, old, new, message):
+    text = default_study_path().read_text()
+    assert old in text
+    with pytest.raises(ValueError, match=message) as e:
+        load_study(_write(tmp_path, text.replace(old, new, 1)))
+    assert "\n" not in str(e.value)
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(ValueError, match="not found"):
+        load_study(tmp_path / "nope.toml")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_study(_write(tmp_path, "grid_size = [\n"))
+
+
+def test_pipeline_never_imports_app():
+    offenders = []
+    for path in PIPELINE.rglob("*.py"):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module]
+            offenders += [f"{path.name}: {n}" for n in names if n == "app" or n.startswith("app.")]
+    assert offenders == []
