@@ -1,0 +1,11 @@
+"""Offscreen MuJoCo videos of the Fetch robot for a study (``ensure_rendered``).
+
+See :mod:`app.rendering.scene` for the scene and the cell ↔ table mapping,
+:mod:`app.rendering.gl` for the choice of OpenGL backend, :mod:`app.rendering.encode`
+for the video formats and :mod:`app.rendering.media` for the cache.
+"""
+
+from app.rendering.errors import RenderError
+from app.rendering.media import RENDERER_VERSION, RenderedStudy, ensure_rendered, media_directory
+
+__all__ = ["RENDERER_VERSION", "RenderError", "RenderedStudy", "ensure_rendered", "media_directory"]

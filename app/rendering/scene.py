@@ -1,0 +1,313 @@
+"""The Fetch robot over a study's grid: the MuJoCo scene, the clip timing and the motion.
+
+The scene is gymnasium-robotics' FetchReach model (``assets/fetch/reach.xml``)
+edited with :class:`mujoco.MjSpec` before compiling: a faint checker texture marks
+the grid on the tabletop, the two objects sit on their cells, and the light is
+softened so the grid is not washed out. After compiling, FetchReach's ``target0``
+marker and the mocap body's green cross-hair are hidden. A fixed camera looks at the
+table from above its front-right corner, facing the robot.
+
+Cell ↔ table mapping (world metres, robot base near x = 0.4 facing +x):
+
+* the grid is a square of side :data:`GRID_SIDE_M` centred at :data:`GRID_CENTRE_XY`
+  on the tabletop (z = :data:`TABLE_TOP_Z`), inside the area FetchReach samples its
+  goals from (±0.15 m around the gripper's rest position);
+* grid +x is world +x (away from the robot, toward the camera);
+* grid +y is world −y (the robot's right); so from the robot's point of view cell
+  (0, 0) is near and to its left, and the camera sees grid +y going to the image left;
+* the centre of cell (x, y) is ``GRID_CENTRE_XY + ((x - (n-1)/2)·s, -(y - (n-1)/2)·s)``
+  with ``s = GRID_SIDE_M / n`` (0.06 m for the paper's 6×6 grid).
+
+The gripper is moved by its mocap body (``robot0:mocap``, welded to the gripper)
+along a minimum-jerk path from one cell centre to the next while physics runs, so
+the arm follows; it hovers :data:`HOVER_CLEARANCE_M` above the objects and lowers to
+touch an object at the last cell of a path if one is there.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from app.rendering.errors import RenderError
+from pipeline.study import Cell, StudyDefinition
+
+#: Centre of the grid on the tabletop, world (x, y) in metres.
+GRID_CENTRE_XY = (1.30, 0.75)
+#: Side of the whole grid in metres (6 cells of 0.06 m for the paper's study).
+GRID_SIDE_M = 0.36
+#: Height of the tabletop (table0 body at z = 0.2 with half-height 0.2).
+TABLE_TOP_Z = 0.40
+#: Largest object side in metres; smaller grids' cells shrink the objects to 75 % of a cell.
+MAX_OBJECT_SIDE_M = 0.045
+#: Fingertips are this far below the ``robot0:grip`` site (finger half-length 0.0385 m − 0.02 m).
+FINGERTIP_BELOW_GRIP_M = 0.0185
+#: Gap between the fingertips and the objects' tops while moving between cells.
+HOVER_CLEARANCE_M = 0.03
+#: Gap between the fingertips and the object's top when touching it.
+TOUCH_CLEARANCE_M = 0.002
+#: Checkerboard colours: the table's own 0.93 grey and a slightly darker grey.
+GRID_LIGHT_RGB = (0.93, 0.93, 0.93)
+GRID_DARK_RGB = (0.85, 0.85, 0.85)
+#: Multisample anti-aliasing of the offscreen buffer (0 = off; see build_spec).
+OFFSCREEN_SAMPLES = 0
+#: The gripper's orientation (fingers pointing down), as FetchEnv sets it.
+GRIPPER_QUAT = (1.0, 0.0, 1.0, 0.0)
+#: Fetch's base joints at rest, as FetchReach sets them.
+INITIAL_QPOS = {"robot0:slide0": 0.4049, "robot0:slide1": 0.48, "robot0:slide2": 0.0}
+#: Physics time (s) before the first frame, for the arm to settle over the start cell.
+SETTLE_S = 2.0
+#: Physics timesteps between updates of the mocap target.
+SUBSTEPS_PER_TARGET = 5
+#: Fraction of an action's time spent moving; the rest the gripper holds still.
+MOVE_FRACTION = 0.7
+#: Fixed camera: looks at this point from the front-right, above the table.
+CAMERA_LOOKAT = (1.24, 0.77, 0.55)
+CAMERA_DISTANCE_M = 0.95
+CAMERA_AZIMUTH_DEG = 160.0
+CAMERA_ELEVATION_DEG = -45.0
+CAMERA_FOVY_DEG = 45.0
+
+
+def fetch_assets_dir() -> Path:
+    """gymnasium-robotics' Fetch model directory (reach.xml, robot.xml, shared.xml)."""
+    # find_spec, not import: importing gymnasium_robotics prints a deprecation notice.
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    if spec is None or not spec.submodule_search_locations:
+        raise RenderError("gymnasium-robotics is not installed (pip install gymnasium-robotics==1.4.2)")
+    return Path(spec.submodule_search_locations[0]) / "envs" / "assets" / "fetch"
+
+
+@dataclass(frozen=True)
+class ClipTiming:
+    """Frame counts of a clip: a still, one block of frames per action, a still.
+
+    Frame ``i`` is shown from ``i / fps`` to ``(i + 1) / fps`` seconds.
+    """
+
+    fps: int
+    start_frames: int
+    action_frames: int
+    end_frames: int
+
+    @classmethod
+    def for_fps(cls, fps: int, start_s: float = 0.5, action_s: float = 1.0, end_s: float = 0.5) -> "ClipTiming":
+        return cls(fps, max(1, round(start_s * fps)), max(2, round(action_s * fps)), max(1, round(end_s * fps)))
+
+    def n_frames(self, n_actions: int) -> int:
+        return self.start_frames + n_actions * self.action_frames + self.end_frames
+
+    def duration(self, n_actions: int) -> float:
+        """Seconds."""
+        return self.n_frames(n_actions) / self.fps
+
+    def segments(self, n_actions: int) -> list[tuple[float, float]]:
+        """``(start, end)`` seconds of each action; ``end`` is when the action has finished."""
+        first = self.start_frames
+        return [
+            ((first + k * self.action_frames) / self.fps, (first + (k + 1) * self.action_frames) / self.fps)
+            for k in range(n_actions)
+        ]
+
+
+def grid_cell_size(grid_size: int) -> float:
+    """Side of one cell in metres."""
+    return GRID_SIDE_M / grid_size
+
+
+def cell_centre(cell: Cell, grid_size: int) -> np.ndarray:
+    """World ``(x, y)`` in metres of a cell's centre on the tabletop, shape (2,)."""
+    s = grid_cell_size(grid_size)
+    half = (grid_size - 1) / 2
+    return np.array(
+        [GRID_CENTRE_XY[0] + (cell[0] - half) * s, GRID_CENTRE_XY[1] - (cell[1] - half) * s]
+    )
+
+
+def object_side(grid_size: int) -> float:
+    """Side of the cube objects in metres."""
+    return min(MAX_OBJECT_SIDE_M, 0.75 * grid_cell_size(grid_size))
+
+
+def build_spec(study: StudyDefinition, width: int, height: int):
+    """The FetchReach model plus grid, objects and camera, as an uncompiled ``mujoco.MjSpec``."""
+    import mujoco
+
+    spec = mujoco.MjSpec.from_file(str(fetch_assets_dir() / "reach.xml"))
+    spec.visual.global_.offwidth = width
+    spec.visual.global_.offheight = height
+    # The default gradient skybox shows its cube seams as lines; a flat sky is calmer.
+    for texture in spec.textures:
+        if texture.type == mujoco.mjtTexture.mjTEXTURE_SKYBOX:
+            texture.builtin = mujoco.mjtBuiltin.mjBUILTIN_FLAT
+            texture.rgb1 = [0.86, 0.89, 0.93]
+            texture.rgb2 = [0.86, 0.89, 0.93]
+    # Light so that the 0.93-grey table is not saturated to white and the grid shows.
+    spec.visual.headlight.ambient = [0.05, 0.05, 0.05]
+    spec.visual.headlight.diffuse = [0.3, 0.3, 0.3]
+    for light in spec.lights:
+        light.ambient = [0.15, 0.15, 0.15]
+        light.diffuse = [0.6, 0.6, 0.6]
+
+    # Multisampling quadruples llvmpipe's work per pixel; without it edges are slightly
+    # jagged but a cold render of the paper's clips takes half the time.
+    spec.visual.quality.offsamples = OFFSCREEN_SAMPLES
+
+    # The grid is a thin slab on the tabletop with a checker texture: one geom, and
+    # mipmapped texture edges do not shimmer the way edges of many small boxes do.
+    n = study.grid_size
+    spec.add_texture(
+        name="study_grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        width=64, height=64, rgb1=list(GRID_LIGHT_RGB), rgb2=list(GRID_DARK_RGB),
+    )
+    grid_material = spec.add_material(
+        name="study_grid", texrepeat=[n / 2, n / 2], texuniform=False, specular=0.0, shininess=0.5, reflectance=0.0
+    )
+    grid_material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "study_grid"
+    decoration = dict(contype=0, conaffinity=0)
+    thickness = 0.001  # thick enough not to z-fight with the tabletop from the camera's distance
+    spec.worldbody.add_geom(
+        name="study_grid", type=mujoco.mjtGeom.mjGEOM_BOX, size=[GRID_SIDE_M / 2, GRID_SIDE_M / 2, thickness],
+        pos=[*GRID_CENTRE_XY, TABLE_TOP_Z + thickness], material="study_grid", **decoration,
+    )
+    half_side = object_side(n) / 2
+    for which in ("goal", "distractor"):
+        x, y = cell_centre(study.objects_cell(which), n)
+        spec.worldbody.add_geom(
+            name=f"object_{which}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[half_side] * 3,
+            pos=[x, y, TABLE_TOP_Z + 2 * thickness + half_side], rgba=list(study.objects[which].rgba),
+            **decoration,
+        )
+    return spec
+
+
+class FetchGridScene:
+    """A compiled scene, its physics state and an offscreen renderer of ``width × height`` pixels.
+
+    Call :func:`app.rendering.gl.configure_gl` before creating one.
+    """
+
+    def __init__(self, study: StudyDefinition, width: int, height: int):
+        import mujoco
+
+        self._mujoco = mujoco
+        self.study = study
+        self.width, self.height = width, height
+        self.model = build_spec(study, width, height).compile()
+        # Hide FetchReach's goal marker and the mocap body's green cross-hair lines.
+        self.model.site("target0").rgba[:] = 0.0
+        mocap_body = self.model.body("robot0:mocap").id
+        self.model.geom_rgba[self.model.geom_bodyid == mocap_body] = 0.0
+        self.data = mujoco.MjData(self.model)
+        self._grip_site = self.model.site("robot0:grip").id
+        self._finger_qpos = [
+            self.model.joint(name).qposadr[0]
+            for name in ("robot0:l_gripper_finger_joint", "robot0:r_gripper_finger_joint")
+        ]
+        self.camera = mujoco.MjvCamera()
+        self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        self.camera.lookat[:] = CAMERA_LOOKAT
+        self.camera.distance = CAMERA_DISTANCE_M
+        self.camera.azimuth = CAMERA_AZIMUTH_DEG
+        self.camera.elevation = CAMERA_ELEVATION_DEG
+        self.model.vis.global_.fovy = CAMERA_FOVY_DEG
+        self.renderer = mujoco.Renderer(self.model, height, width)
+        s = object_side(study.grid_size)
+        self.hover_z = TABLE_TOP_Z + s + HOVER_CLEARANCE_M + FINGERTIP_BELOW_GRIP_M
+        self.touch_z = TABLE_TOP_Z + s + TOUCH_CLEARANCE_M + FINGERTIP_BELOW_GRIP_M
+        self._object_cells = {study.goal, study.distractor}
+
+    def close(self) -> None:
+        self.renderer.close()
+
+    # ------------------------------------------------------------ physics
+    def grip_position(self) -> np.ndarray:
+        """World position (x, y, z) in metres of the gripper's grip site, shape (3,)."""
+        return self.data.site_xpos[self._grip_site].copy()
+
+    def _mocap_target(self, grip_xyz: np.ndarray) -> np.ndarray:
+        # The weld holds the gripper link where the mocap is; the grip site hangs 0.02 m below it.
+        return grip_xyz + np.array([0.0, 0.0, 0.02])
+
+    def reset(self, start: Cell) -> None:
+        """Put the arm at rest as FetchReach does, then hold the gripper over ``start``."""
+        mj, m, d = self._mujoco, self.model, self.data
+        mj.mj_resetData(m, d)
+        for name, value in INITIAL_QPOS.items():
+            d.qpos[m.joint(name).qposadr[0]] = value
+        m.eq_data[:, :7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # FetchEnv's reset_mocap_welds
+        mj.mj_forward(m, d)
+        x, y = cell_centre(start, self.study.grid_size)
+        d.mocap_pos[0] = self._mocap_target(np.array([x, y, self.hover_z]))
+        d.mocap_quat[0] = GRIPPER_QUAT
+        self._advance_to(d.time + SETTLE_S)
+
+    def _advance_to(self, time_s: float, target=None, t0: float = 0.0) -> None:
+        """Step physics until ``data.time`` is ``time_s`` (to the nearest 2 ms timestep).
+
+        ``target(t)`` gives the grip position ``t`` seconds after ``t0``; the mocap
+        follows it, updated every :data:`SUBSTEPS_PER_TARGET` timesteps (10 ms): smooth
+        to the eye and five times fewer Python calls than every step.
+        """
+        mj, m, d = self._mujoco, self.model, self.data
+        remaining = round((time_s - d.time) / m.opt.timestep)
+        while remaining > 0:
+            chunk = min(SUBSTEPS_PER_TARGET, remaining)
+            if target is not None:
+                d.mocap_pos[0] = self._mocap_target(target(d.time + chunk * m.opt.timestep - t0))
+            mj.mj_step(m, d, nstep=chunk)
+            d.qpos[self._finger_qpos] = 0.0  # the gripper stays closed, as in FetchReach
+            remaining -= chunk
+
+    # ------------------------------------------------------------- frames
+    def render(self) -> np.ndarray:
+        """The current view, uint8 RGB of shape (height, width, 3)."""
+        self.renderer.update_scene(self.data, camera=self.camera)
+        return self.renderer.render()
+
+    def play(self, cells: Sequence[Cell], timing: ClipTiming) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Frames of one clip along ``cells``: yields ``(frame (h, w, 3) uint8, grip position (3,) m)``.
+
+        Yields exactly ``timing.n_frames(len(cells) - 1)`` frames, each showing the
+        scene at the end of its 1/fps interval. The stills are held frames: the arm
+        is at rest there (it moves < 0.01 mm), so the start still repeats the first
+        frame and the end still repeats the last frame of the last action, and only
+        the frames of the actions are rendered.
+        """
+        n = self.study.grid_size
+        self.reset(cells[0])
+        clip_start = self.data.time
+        segments = timing.segments(len(cells) - 1)
+        still = self.render(), self.grip_position()
+        for _ in range(timing.start_frames):
+            yield still
+        last = len(cells) - 2
+        for k, ((a, b), (seg_start, seg_end)) in enumerate(zip(zip(cells, cells[1:]), segments)):
+            start = np.array([*cell_centre(a, n), self.hover_z])
+            end_z = self.touch_z if k == last and tuple(b) in self._object_cells else self.hover_z
+            end = np.array([*cell_centre(b, n), end_z])
+            path = _MinimumJerk(start, end, MOVE_FRACTION * (seg_end - seg_start))
+            t0 = clip_start + seg_start
+            self._advance_to(t0)
+            for m in range(1, timing.action_frames + 1):
+                self._advance_to(t0 + m / timing.fps, path, t0)
+                still = self.render(), self.grip_position()
+                yield still
+        for _ in range(timing.end_frames):
+            yield still
+
+
+class _MinimumJerk:
+    """Position along the straight line ``start → end`` at time t with a minimum-jerk profile."""
+
+    def __init__(self, start: np.ndarray, end: np.ndarray, duration: float):
+        self.start, self.end, self.duration = start, end, duration
+
+    def __call__(self, t: float) -> np.ndarray:
+        u = min(max(t / self.duration, 0.0), 1.0)
+        s = u**3 * (10 - 15 * u + 6 * u**2)
+        return self.start + s * (self.end - self.start)

@@ -1,0 +1,237 @@
+"""The renderer: files and manifest of the paper's study at a tiny size, the gripper's
+positions, the cache, determinism and the GL backend's error message."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from app.rendering import RENDERER_VERSION, RenderError, ensure_rendered, media_directory
+from app.rendering import media as media_module
+from app.rendering import scene as scene_module
+from app.rendering.encode import ClipEncoder, ffmpeg_exe
+from app.rendering.gl import INSTALL_HINT, choose_backend, configure_gl
+from pipeline.study import load_study
+
+WIDTH, HEIGHT, FPS = 160, 120, 10
+
+
+@pytest.fixture(scope="module")
+def study():
+    return load_study()
+
+
+@pytest.fixture(scope="module")
+def rendered(study, tmp_path_factory):
+    return ensure_rendered(study, tmp_path_factory.mktemp("media"), progress=False, width=WIDTH, height=HEIGHT, fps=FPS)
+
+
+def _probe(path: Path) -> str:
+    """ffmpeg's description of a media file (stderr of ``ffmpeg -i``)."""
+    return subprocess.run([ffmpeg_exe(), "-hide_banner", "-i", str(path)], capture_output=True, text=True).stderr
+
+
+def test_manifest_describes_four_clips_of_three_steps(rendered, study):
+    m = rendered.manifest
+    assert rendered.fresh
+    assert json.loads((rendered.directory / "manifest.json").read_text()) == m
+    assert (m["study_id"], m["study_digest"], m["renderer_version"]) == (study.id, study.digest(), RENDERER_VERSION)
+    assert (m["width"], m["height"], m["fps"]) == (WIDTH, HEIGHT, FPS)
+    assert [c["index"] for c in m["clips"]] == [0, 1, 2, 3]
+    assert [c["path"] for c in m["clips"]] == [p.name for p in study.paths]
+    assert rendered.directory.name.startswith(f"{study.id}-")
+    for clip in m["clips"]:
+        assert [s["step"] for s in clip["steps"]] == [0, 1, 2]
+        times = [0.0] + [t for s in clip["steps"] for t in (s["start"], s["end"])] + [clip["duration"]]
+        assert times == sorted(times) and times[1] > 0 and times[-2] < times[-1]
+        # 0.5 s still, 1 s per action, 0.5 s still, exact in frames at 10 fps
+        assert clip["steps"][0] == {"step": 0, "start": 0.5, "end": 1.5}
+        assert clip["steps"][2]["end"] == 3.5 and clip["duration"] == 4.0
+
+
+def test_videos_are_h264_mp4_and_vp9_webm_with_posters(rendered):
+    for clip in rendered.manifest["clips"]:
+        mp4, webm, poster = (rendered.directory / clip[k] for k in ("mp4", "webm", "poster"))
+        head = mp4.read_bytes()[:64]
+        assert head[4:8] == b"ftyp"
+        assert head.find(b"moov") > 0, "faststart: the index comes before the media data"
+        info = _probe(mp4)
+        assert "Video: h264" in info and "avc1" in info and "yuv420p" in info and f"{WIDTH}x{HEIGHT}" in info
+        assert "Duration: 00:00:04.00" in info
+        assert webm.read_bytes()[:4] == bytes.fromhex("1A45DFA3")
+        assert "Video: vp9" in _probe(webm)
+        assert poster.read_bytes()[:2] == b"\xff\xd8"
+        assert iio.imread(poster).shape == (HEIGHT, WIDTH, 3)
+
+
+def test_gripper_ends_each_action_over_the_next_cell(rendered, study):
+    info = json.loads((rendered.directory / "render.json").read_text())
+    assert info["versions"]["mujoco"] and info["gl_backend"] in ("egl", "osmesa")
+    for clip, path in zip(info["clips"], study.paths):
+        assert clip["cells"] == [list(c) for c in path.cells]
+        for k, grip in enumerate(clip["gripper_at_step_end_m"]):
+            target = scene_module.cell_centre(path.cells[k + 1], study.grid_size)
+            assert np.linalg.norm(np.array(grip[:2]) - target) < 0.003
+        # hovering over the table, lowered onto the object at the end of the path
+        zs = [g[2] for g in clip["gripper_at_step_end_m"]]
+        top = scene_module.TABLE_TOP_Z + scene_module.object_side(study.grid_size)
+        assert all(z > top for z in zs)
+        assert zs[-1] < zs[0] - 0.02
+
+
+def test_cell_mapping_axes():
+    c = scene_module.cell_centre
+    assert np.allclose(c((0, 0), 6), [1.15, 0.90]) and np.allclose(c((5, 5), 6), [1.45, 0.60])
+    assert np.allclose(c((1, 0), 6) - c((0, 0), 6), [0.06, 0.0])  # grid +x = world +x
+    assert np.allclose(c((0, 1), 6) - c((0, 0), 6), [0.0, -0.06])  # grid +y = world -y
+
+
+def test_second_call_is_a_cache_hit_and_renders_nothing(rendered, study, monkeypatch):
+    before = (rendered.directory / "manifest.json").stat().st_mtime_ns
+
+    def no_rendering(*args, **kwargs):
+        raise AssertionError("rendered again")
+
+    monkeypatch.setattr(media_module, "_render_into", no_rendering)
+    again = ensure_rendered(study, rendered.directory.parent, progress=False, width=WIDTH, height=HEIGHT, fps=FPS)
+    assert not again.fresh
+    assert again.directory == rendered.directory and again.manifest == rendered.manifest
+    assert (rendered.directory / "manifest.json").stat().st_mtime_ns == before
+    assert [p.name for p in rendered.directory.parent.iterdir()] == [rendered.directory.name]
+
+
+def test_cli_reports_the_cached_clips(rendered):
+    done = subprocess.run(
+        [sys.executable, "-m", "app.cli", "render", "--out", str(rendered.directory.parent),
+         "--width", str(WIDTH), "--height", str(HEIGHT), "--fps", str(FPS)],
+        capture_output=True, text=True, env={k: v for k, v in os.environ.items() if k != "STUDY_FILE"},
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("cached: 4 clips of clear-paper-6x6") and str(rendered.directory) in done.stdout
+
+
+def test_changed_study_or_size_gets_another_directory(study, tmp_path):
+    base = media_directory(study, tmp_path, WIDTH, HEIGHT, FPS)
+    objects = dict(study.objects)
+    objects["distractor"] = objects["distractor"].model_copy(update={"rgba": (0.1, 0.8, 0.1, 1.0)})
+    greener = study.model_copy(update={"objects": objects})
+    assert greener.digest() != study.digest()
+    assert media_directory(greener, tmp_path, WIDTH, HEIGHT, FPS) != base
+    assert media_directory(study, tmp_path, WIDTH, HEIGHT, FPS + 1) != base
+    assert media_directory(study, tmp_path, WIDTH, HEIGHT, FPS) == base
+
+
+def test_frames_are_deterministic(study):
+    configure_gl()
+    timing = scene_module.ClipTiming(fps=5, start_frames=1, action_frames=3, end_frames=1)
+    cells = study.paths[1].cells[:2]
+    runs = []
+    for _ in range(2):
+        scene = scene_module.FetchGridScene(study, 64, 48)
+        try:
+            runs.append([(f.copy(), g) for f, g in scene.play(cells, timing)])
+        finally:
+            scene.close()
+    assert len(runs[0]) == timing.n_frames(1) == 5
+    for (f1, g1), (f2, g2) in zip(*runs):
+        assert f1.shape == (48, 64, 3) and f1.dtype == np.uint8
+        assert np.array_equal(f1, f2) and np.array_equal(g1, g2)
+    assert not np.array_equal(runs[0][0][0], runs[0][-1][0]), "the arm moved"
+
+
+def test_encoding_is_byte_identical(tmp_path):
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(6, 32, 48, 3), dtype=np.uint8)
+    for run in ("a", "b"):
+        with ClipEncoder(tmp_path / f"{run}.mp4", tmp_path / f"{run}.webm", 48, 32, 10) as enc:
+            for f in frames:
+                enc.add(f)
+    assert (tmp_path / "a.mp4").read_bytes() == (tmp_path / "b.mp4").read_bytes()
+    assert (tmp_path / "a.webm").read_bytes() == (tmp_path / "b.webm").read_bytes()
+
+
+def test_backend_falls_back_from_egl_to_osmesa():
+    tried = []
+
+    def probe(name):
+        tried.append(name)
+        return None if name == "osmesa" else "no EGL display"
+
+    assert choose_backend({}, probe) == "osmesa" and tried == ["egl", "osmesa"]
+    assert choose_backend({"MUJOCO_GL": "EGL"}, lambda name: None) == "egl"
+
+
+def test_no_backend_names_what_to_install():
+    with pytest.raises(RenderError) as e:
+        choose_backend({}, lambda name: f"{name} missing")
+    message = str(e.value)
+    assert message.startswith(INSTALL_HINT) and "\n" not in message
+    assert "egl: egl missing" in message and "osmesa: osmesa missing" in message
+
+
+def test_cli_with_a_broken_backend_prints_one_line(tmp_path):
+    env = dict(os.environ, MUJOCO_GL="no-such-backend")
+    done = subprocess.run(
+        [sys.executable, "-m", "app.cli", "render", "--out", str(tmp_path), "--width", "32", "--height", "32"],
+        capture_output=True, text=True, env=env,
+    )
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "apt-get install libegl1 libgl1-mesa-dri" in lines[0] and "libosmesa6" in lines[0]
+    assert "MUJOCO_GL=no-such-backend" in lines[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_size_is_a_render_error(study, tmp_path):
+    with pytest.raises(RenderError, match="even"):
+        ensure_rendered(study, tmp_path, progress=False, width=161, height=120, fps=FPS)
+    with pytest.raises(RenderError, match="fps"):
+        ensure_rendered(study, tmp_path, progress=False, width=WIDTH, height=HEIGHT, fps=0)
+
+
+def test_force_renders_again_byte_identically(study, tmp_path):
+    two_steps = study.model_copy(update={"paths": study.paths[:1]})
+    first = ensure_rendered(two_steps, tmp_path, progress=False, width=32, height=24, fps=4)
+    cached = ensure_rendered(two_steps, tmp_path, progress=False, width=32, height=24, fps=4)
+    files = {p.name: p.read_bytes() for p in first.directory.iterdir()}
+    forced = ensure_rendered(two_steps, tmp_path, progress=False, width=32, height=24, fps=4, force=True)
+    assert (first.fresh, cached.fresh, forced.fresh) == (True, False, True)
+    assert forced.directory == first.directory and forced.manifest == first.manifest
+    assert len(forced.manifest["clips"]) == 1
+    assert {p.name: p.read_bytes() for p in forced.directory.iterdir()} == files, "byte-identical output"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [first.directory.name], "no temporary left behind"
+
+
+def test_a_concurrent_renderers_finished_directory_wins(tmp_path):
+    done = tmp_path / "study-abc"
+    done.mkdir()
+    (done / "manifest.json").write_text('{"clips": []}')
+    late = tmp_path / ".study-abc.tmp"
+    late.mkdir()
+    (late / "manifest.json").write_text('{"clips": [1]}')
+    media_module._install(late, done, replace=False)
+    assert json.loads((done / "manifest.json").read_text()) == {"clips": []}
+
+
+def test_render_error_is_a_value_error():
+    assert issubclass(RenderError, ValueError)
+
+
+def test_mujoco_imported_too_early_is_explained():
+    code = (
+        "import mujoco\n"
+        "from app.rendering.gl import configure_gl\n"
+        "from app.rendering import RenderError\n"
+        "try:\n    configure_gl()\nexcept RenderError as e:\n    print(e)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY")}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert "set MUJOCO_GL=egl before anything imports mujoco" in done.stdout
