@@ -1,0 +1,120 @@
+"""Benchmark: replay 10,000 synthetic participants (120,000 labels) through 100 CLEAR classifiers.
+
+    .venv/bin/python bench/replay.py [--classifiers DIR] [--participants 10000] [--seed 0]
+
+Without --classifiers it first pretrains 100 classifiers at the paper's budget
+(100 runs × 750 episodes, seed 0; a few seconds) into a temp directory. The crowd
+is drawn in memory from the noise model of pipeline.crowd (accuracy 0.575) and
+turned into export rows, so the timed path is the one ``clear-study replay`` runs:
+
+1. select_labels: validate 120,000 export rows and apply the exclusion rules;
+2. decisions: predict_proba + CLEAR's filter for every (classifier × label) instance;
+3. report: counts, rates, accuracies and bootstrap CIs overall, per action, per cell
+   and per participant (10,000 groups).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipeline.crowd import draw_crowd  # noqa: E402
+from pipeline.pretrain import PretrainConfig, load_classifiers, pretrain, write_pretrained  # noqa: E402
+from pipeline.replay import replay_decisions, replay_report, select_labels  # noqa: E402
+from pipeline.study import load_study  # noqa: E402
+
+
+class Lap(tuple):
+    """(wall seconds, process CPU seconds)."""
+
+    def __new__(cls, wall: float, cpu: float):
+        return super().__new__(cls, (wall, cpu))
+
+    wall = property(lambda self: self[0])
+    cpu = property(lambda self: self[1])
+
+    def __str__(self) -> str:
+        return f"{self.wall:.2f} s ({self.cpu:.2f} s CPU)"
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+
+    def lap(self) -> Lap:
+        return Lap(time.perf_counter() - self.wall, time.process_time() - self.cpu)
+
+
+def crowd_rows(study, participants: int, seed: int) -> list[dict]:
+    """Label-export rows (contract B) of a synthetic crowd, one per participant × labelled action."""
+    crowd = draw_crowd(study, participants, 0.575, seed)
+    actions = study.labelled_actions()
+    rows = []
+    for i in range(participants):
+        for j, la in enumerate(actions):
+            rows.append({
+                "participant": f"synthetic-{i:05d}", "platform": "synthetic", "status": "completed",
+                "synthetic": True, "debug": False, "clip": la.clip, "step": la.step, "state_x": la.state[0],
+                "state_y": la.state[1], "action": la.action, "label": "good" if crowd.good[i, j] else "bad",
+                "oracle_good": la.oracle_good,
+            })  # fmt: skip
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--classifiers", help="a clear-study pretrain directory (default: pretrain 100 x 750 now)")
+    parser.add_argument("--participants", type=int, default=10_000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    study = load_study()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        directory = args.classifiers
+        if directory is None:
+            started = time.perf_counter()
+            write_pretrained(pretrain(study, PretrainConfig(runs=100, episodes=750, seed=args.seed, ps_C=())), study, tmp)
+            print(f"pretrained 100 classifiers (100 runs x 750 episodes, seed {args.seed}) in {time.perf_counter() - started:.1f} s")
+            directory = tmp
+        loaded = load_classifiers(directory)
+        R = loaded.classifiers.class_count_.shape[0]
+        rows = crowd_rows(study, args.participants, args.seed)
+        n = len(rows)
+
+        clock = Clock()
+        labels = select_labels(rows, study)
+        t_select = clock.lap()
+
+        actions = study.labelled_actions()
+        states = np.array([a.state for a in actions])[labels.action_index]
+        action_ids = np.array([a.action for a in actions])[labels.action_index]
+        clock = Clock()
+        codes, _ = replay_decisions(loaded.classifiers, states, action_ids, labels.delta, loaded.grid, loaded.features)
+        t_decide = clock.lap()
+        assert codes.shape == (R, n)
+
+        clock = Clock()
+        report = replay_report(loaded.classifiers, labels, study, loaded.grid, loaded.features, seed=0)
+        t_report = clock.lap()
+
+    instances = n * R
+    print(f"{args.participants} participants, {n} labels x {R} classifiers = {instances:,} instances")
+    print("times: wall s (process CPU s; the machine may be shared)")
+    print(f"select_labels (validate {n} export rows): {t_select}")
+    print(f"decisions (predict_proba + clear_filter, all instances): {t_decide} = {instances / t_decide.wall:,.0f} labels x classifiers / s")
+    print(f"full report (counts + bootstrap CIs, {args.participants} participants): {t_report}")
+    total = Lap(t_select.wall + t_decide.wall + t_report.wall, t_select.cpu + t_decide.cpu + t_report.cpu)
+    print(f"total replay: {total} = {instances / total.wall:,.0f} labels x classifiers / s")
+    print(f"accuracy before {report['accuracy_before']:.4f}, after {report['accuracy_after']:.4f}, discarded {report['rates']['discard']:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,921 @@
+"""Replay collected labels through pretrained CLEAR classifiers (paper Section V-B).
+
+Every included label passes through every classifier. A label is the teacher's
+feedback on one labelled action: ``delta = +1`` for "good", ``-1`` for "bad",
+``0`` for "not sure". CLEAR's filter (:func:`pipeline.clear.clear_filter`) turns
+the classifier's ``predict_proba`` of the action's features and ``delta`` into
+KEEP, INVERT, DISCARD or ADD (ADD only when ``delta == 0``).
+
+Ground truth: a label is correct iff it agrees with the true-goal oracle
+(``good`` iff the move brings the gripper closer to the true goal in Manhattan
+distance, :attr:`pipeline.study.LabelledAction.oracle_good`).
+
+* accuracy before = correct labels / labels that are not "not sure";
+* accuracy after = correct feedback / (classifier × label) instances that were
+  kept or inverted, an inverted label counting as its opposite;
+* rates = instances of each decision / all instances.
+
+Speed: the decision depends only on the label's (state, action, delta) and the
+classifier, and a study has few distinct ones (12 labelled actions, 10
+distinct state-action pairs in the paper's). So probabilities are computed once
+per distinct (state, action, delta, oracle) combination and classifier, and the
+per-group counts are a matrix product of "how many labels of each group have
+each combination" with "what each classifier decides for each combination".
+
+Confidence intervals are over the classifiers: the percentile bootstrap of the
+pooled statistic when whole classifiers are resampled (``ci95``), and the 2.5-97.5
+percentiles of the per-classifier values (``classifier_range95``, what one
+pretrained classifier would give).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.study import LabelledAction, StudyDefinition
+
+#: Label text -> teacher feedback ``delta``.
+DELTA_OF_LABEL: dict[str, int] = {"good": 1, "bad": -1, "not_sure": 0}
+
+#: Columns of the server's label export that replay reads (the export has more).
+REQUIRED_COLUMNS: tuple[str, ...] = (
+    "participant", "platform", "synthetic", "debug", "clip", "step",
+    "state_x", "state_y", "action", "label", "oracle_good",
+)  # fmt: skip
+
+#: Per group and classifier, in this order (last axis of :attr:`GroupCounts.after`).
+COUNT_FIELDS: tuple[str, ...] = ("keep", "invert", "add", "discard", "correct_after", "correct_added")
+
+#: The paper's figures for its 10 MTurk participants (Section V-B).
+PAPER_FIGURES: dict[str, float | int] = {
+    "participants": 10,
+    "labels": 120,
+    "classifiers": 100,
+    "instances": 12_000,
+    "kept": 8_580,
+    "discarded": 3_420,
+    "accuracy_before": 0.575,
+    "accuracy_after": 0.65,
+}
+
+#: Bootstrap resamples of the classifiers for every ``ci95``.
+BOOTSTRAP_RESAMPLES = 2_000
+
+
+# --- decisions ------------------------------------------------------------------------------
+
+
+def replay_decisions(
+    classifiers, states: np.ndarray, actions: np.ndarray, deltas: np.ndarray, grid: int, features: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """CLEAR's decision and returned feedback for every classifier and label.
+
+    ``classifiers`` has ``predict_proba(X (m, F)) -> (R, m, 3)`` (a
+    :class:`pipeline.nb.BatchedMultinomialNB`); ``states`` is ``(n, 2)`` cells,
+    ``actions`` and ``deltas`` ``(n,)``. Returns decision codes ``(R, n)`` int
+    (:data:`pipeline.clear.DECISIONS`) and feedback values ``(R, n)`` float.
+    """
+    combos, inverse = _combinations(states, actions, deltas)
+    codes, feedback = _combination_decisions(classifiers, combos, grid, features)
+    return codes[:, inverse], feedback[:, inverse]
+
+
+def _combinations(states, actions, deltas, *extra) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows of ``(x, y, action, delta, *extra)`` (m, 4+) and each label's row index (n,).
+
+    The rows are packed into one integer key (mixed radix over each column's range), so
+    finding the distinct ones is a 1-D ``np.unique``.
+    """
+    states = np.asarray(states, dtype=np.int64).reshape(-1, 2)
+    columns = [states[:, 0], states[:, 1], np.asarray(actions, dtype=np.int64), np.asarray(deltas, dtype=np.int64)]
+    columns += [np.asarray(e, dtype=np.int64) for e in extra]
+    table = np.column_stack(columns)
+    if table.shape[0] == 0:
+        return table, np.zeros(0, dtype=np.int64)
+    low = table.min(axis=0)
+    key = np.ravel_multi_index(tuple((table - low).T), tuple(table.max(axis=0) - low + 1))
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    return table[first], inverse.reshape(-1)
+
+
+def _combination_decisions(classifiers, combos: np.ndarray, grid: int, features: str) -> tuple[np.ndarray, np.ndarray]:
+    from pipeline.clear import DISCARD, clear_filter, encode_features
+
+    X = encode_features(combos[:, :2], combos[:, 2], grid, features)
+    probs = np.asarray(classifiers.predict_proba(X))  # (R, m, 3)
+    delta = np.broadcast_to(combos[:, 3].astype(np.float64), probs.shape[:2])
+    codes, feedback = clear_filter(delta, probs)
+    codes, feedback = np.array(codes), np.array(feedback, dtype=np.float64)
+    # A classifier that never received a sample has NaN probabilities and no prediction:
+    # it withholds the feedback (CLEARConfig.before_training's default, "discard").
+    untrained = ~np.isfinite(probs).all(axis=-1)
+    codes[untrained], feedback[untrained] = DISCARD, 0.0
+    return codes, feedback
+
+
+@dataclass(frozen=True)
+class GroupCounts:
+    """Replay counts of the labels of each group (e.g. one group per participant).
+
+    ``after[g, r]`` holds :data:`COUNT_FIELDS` for group ``g`` and classifier
+    ``r``: shape ``(G, R, 6)``. ``before[g] = (labels that are not "not sure",
+    correct ones)``: shape ``(G, 2)``; ``labels[g]`` is the group's label count.
+    """
+
+    after: np.ndarray
+    before: np.ndarray
+    labels: np.ndarray
+
+
+def replay_counts(
+    classifiers,
+    states: np.ndarray,
+    actions: np.ndarray,
+    deltas: np.ndarray,
+    oracle_good: np.ndarray,
+    groupings: Mapping[str, tuple[np.ndarray, int]],
+    grid: int,
+    features: str,
+) -> dict[str, GroupCounts]:
+    """Replay ``n`` labels through ``R`` classifiers and count decisions per group.
+
+    ``groupings`` maps a name to ``(group index of each label (n,), number of
+    groups G)``. Shapes as in :func:`replay_decisions`; ``oracle_good`` is ``(n,)``
+    bool. Returns a :class:`GroupCounts` per grouping.
+    """
+    from pipeline.clear import DECISIONS
+
+    deltas = np.asarray(deltas, dtype=np.int64)
+    oracle_good = np.asarray(oracle_good, dtype=bool)
+    combos, inverse = _combinations(states, actions, deltas, oracle_good)
+    codes, feedback = _combination_decisions(classifiers, combos, grid, features)
+    keep, invert, add, discard = (DECISIONS.index(name) for name in ("KEEP", "INVERT", "ADD", "DISCARD"))
+
+    combo_delta, combo_oracle = combos[:, 3], combos[:, 4].astype(bool)
+    label_correct = (combo_delta > 0) == combo_oracle  # meaningful where delta != 0
+    per_combo = np.stack(
+        [
+            codes == keep,
+            codes == invert,
+            codes == add,
+            codes == discard,
+            ((codes == keep) & label_correct) | ((codes == invert) & ~label_correct & (combo_delta != 0)),
+            (codes == add) & ((feedback > 0) == combo_oracle),
+        ],
+        axis=-1,
+    ).astype(np.float64)  # (R, m, 6)
+
+    labelled = (deltas != 0).astype(np.float64)
+    correct_before = (labelled > 0) & ((deltas > 0) == oracle_good)
+    m = combos.shape[0]
+    out = {}
+    for name, (group, n_groups) in groupings.items():
+        group = np.asarray(group, dtype=np.int64)
+        labels_per_combo = np.bincount(group * m + inverse, minlength=n_groups * m).reshape(n_groups, m)
+        after = np.einsum("gm,rmf->grf", labels_per_combo.astype(np.float64), per_combo, optimize=True)
+        before = np.stack(
+            [np.bincount(group, labelled, n_groups), np.bincount(group, correct_before.astype(np.float64), n_groups)],
+            axis=-1,
+        )
+        out[name] = GroupCounts(
+            after=np.rint(after).astype(np.int64),
+            before=np.rint(before).astype(np.int64),
+            labels=np.bincount(group, minlength=n_groups),
+        )
+    return out
+
+
+# --- statistics -----------------------------------------------------------------------------
+
+
+def _ratio(numerator, denominator) -> np.ndarray:
+    """``numerator / denominator`` elementwise, NaN where the denominator is 0."""
+    numerator, denominator = np.broadcast_arrays(np.asarray(numerator, dtype=np.float64), np.asarray(denominator, dtype=np.float64))
+    out = np.full(numerator.shape, np.nan)
+    np.divide(numerator, denominator, out=out, where=denominator > 0)
+    return out
+
+
+def _statistics(counts: np.ndarray) -> np.ndarray:
+    """Rates and accuracies from counts ``(6, ...)`` (:data:`COUNT_FIELDS`) -> ``(7, ...)`` (:data:`STATISTICS`)."""
+    keep, invert, add, discard, correct_after, correct_added = counts
+    instances = keep + invert + add + discard
+    passed = keep + invert
+    return np.stack(
+        [
+            _ratio(keep, instances),
+            _ratio(invert, instances),
+            _ratio(add, instances),
+            _ratio(discard, instances),
+            _ratio(passed, instances),
+            _ratio(correct_after, passed),
+            _ratio(correct_added, add),
+        ]
+    )
+
+
+#: Names of the first axis of :func:`_statistics`.
+STATISTICS: tuple[str, ...] = ("keep", "invert", "add", "discard", "kept_or_inverted", "accuracy_after", "accuracy_added")
+
+
+def _quantiles(values: np.ndarray, probabilities: Sequence[float]) -> np.ndarray:
+    """``np.nanquantile`` along the last axis, taking numpy's fast path for the slices without NaN."""
+    flat = values.reshape(-1, values.shape[-1])
+    has_nan = np.isnan(flat).any(axis=1)
+    out = np.empty((len(probabilities), flat.shape[0]))
+    if (~has_nan).any():
+        out[:, ~has_nan] = np.quantile(flat[~has_nan], probabilities, axis=1)
+    if has_nan.any():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN slice: undefined -> NaN
+            out[:, has_nan] = np.nanquantile(flat[has_nan], probabilities, axis=1)
+    return out.reshape((len(probabilities),) + values.shape[:-1])
+
+
+def classifier_bootstrap_ci(
+    after: np.ndarray, seed: int, n_resamples: int = BOOTSTRAP_RESAMPLES, confidence: float = 0.95
+) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile-bootstrap CI of each pooled statistic when classifiers are resampled.
+
+    ``after`` is ``(G, R, 6)`` counts. Each resample draws ``R`` classifiers with
+    replacement (the same draws for every group) and pools their counts. Returns
+    ``(low, high)``, each ``(G, 7)`` in :data:`STATISTICS` order; NaN where a
+    statistic is undefined in more than half of the resamples.
+    """
+    G, R, _ = after.shape
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, R, size=(n_resamples, R))
+    weights = np.zeros((R, n_resamples))
+    np.add.at(weights, (draws, np.arange(n_resamples)[:, None]), 1.0)  # weights[r, b] = times r drawn in b
+    alpha = (1.0 - confidence) / 2.0
+    low = np.full((G, len(STATISTICS)), np.nan)
+    high = np.full((G, len(STATISTICS)), np.nan)
+    chunk = max(1, 2_000_000 // (len(STATISTICS) * n_resamples))
+    for start in range(0, G, chunk):
+        block = np.moveaxis(after[start : start + chunk].astype(np.float64), -1, 0)  # (6, g, R)
+        pooled = block @ weights  # (6, g, B): counts of each resample
+        stats = _statistics(pooled)  # (7, g, B)
+        defined = np.isfinite(stats).mean(axis=-1) > 0.5
+        q = _quantiles(stats, [alpha, 1.0 - alpha])  # (2, 7, g)
+        low[start : start + chunk] = np.where(defined, q[0], np.nan).T
+        high[start : start + chunk] = np.where(defined, q[1], np.nan).T
+    return low, high
+
+
+def classifier_range(after: np.ndarray, confidence: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """Central ``confidence`` range of the per-classifier statistics: ``(low, high)`` each ``(G, 7)``."""
+    stats = _statistics(np.moveaxis(after.astype(np.float64), -1, 0))  # (7, G, R)
+    alpha = (1.0 - confidence) / 2.0
+    q = _quantiles(stats, [alpha, 1.0 - alpha])  # (2, 7, G)
+    return q[0].T, q[1].T
+
+
+def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the first occurrence of each distinct row, and each row's distinct-row number."""
+    seen: dict[bytes, int] = {}
+    which = np.array([seen.setdefault(row.tobytes(), len(seen)) for row in np.ascontiguousarray(rows)], dtype=np.int64)
+    first = np.zeros(len(seen), dtype=np.int64)
+    first[which[::-1]] = np.arange(len(which))[::-1]
+    return first, which
+
+
+def group_summaries(counts: GroupCounts, seed: int, n_resamples: int = BOOTSTRAP_RESAMPLES) -> list[dict]:
+    """JSON-ready summary of every group: counts, rates, accuracies and their intervals."""
+    pooled = counts.after.sum(axis=1)  # (G, 6)
+    stats = _statistics(pooled.T.astype(np.float64)).T  # (G, 7)
+    # Groups with identical per-classifier counts (common: 12 binary labels allow at most
+    # 4,096 patterns) have identical intervals, so each distinct one is computed once.
+    first, which = _distinct_rows(counts.after.reshape(counts.after.shape[0], -1))
+    ci_low, ci_high = (a[which] for a in classifier_bootstrap_ci(counts.after[first], seed, n_resamples))
+    range_low, range_high = (a[which] for a in classifier_range(counts.after[first]))
+    before = _json_rows(_ratio(counts.before[:, 1], counts.before[:, 0])[:, None])
+    stats, ci_low, ci_high, range_low, range_high = map(_json_rows, (stats, ci_low, ci_high, range_low, range_high))
+    rate_index = {k: STATISTICS.index(k) for k in ("keep", "invert", "discard", "add", "kept_or_inverted")}
+    after_index, added_index = STATISTICS.index("accuracy_after"), STATISTICS.index("accuracy_added")
+    out = []
+    for g, (keep, invert, add, discard, _, _) in enumerate(pooled.tolist()):
+        out.append({
+            "labels": int(counts.labels[g]),
+            "instances": keep + invert + add + discard,
+            "counts": {"keep": keep, "invert": invert, "discard": discard, "add": add},
+            "rates": {k: stats[g][i] for k, i in rate_index.items()},
+            "accuracy_before": before[g][0],
+            "accuracy_after": stats[g][after_index],
+            "accuracy_added": stats[g][added_index],
+            "ci95": {name: [ci_low[g][i], ci_high[g][i]] for i, name in enumerate(STATISTICS)},
+            "classifier_range95": {name: [range_low[g][i], range_high[g][i]] for i, name in enumerate(STATISTICS)},
+        })  # fmt: skip
+    return out
+
+
+def _json_rows(values: np.ndarray) -> list[list[float | None]]:
+    """A 2-D float array as lists of Python floats, NaN as None (JSON null)."""
+    return [[v if v == v else None for v in row] for row in np.asarray(values, dtype=np.float64).tolist()]
+
+
+# --- label records --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LabelSet:
+    """The included labels, one per participant × labelled action (shapes ``(n,)``)."""
+
+    participants: tuple[str, ...]
+    """pseudonyms, in first-seen order"""
+    platforms: tuple[str, ...]
+    synthetic: tuple[bool, ...]
+    participant: np.ndarray
+    """index into ``participants`` of each label"""
+    action_index: np.ndarray
+    """index into ``study.labelled_actions()`` of each label"""
+    delta: np.ndarray
+    """+1 good, -1 bad, 0 not sure"""
+    exclusions: dict
+    """the rules applied and how many participants each removed"""
+
+
+def _as_bool(value, column: str, where: str) -> bool:
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("true", "1", "yes", "t"):
+        return True
+    if text in ("false", "0", "no", "f", ""):
+        return False
+    raise ValueError(f"{where}: column {column!r} must be true or false, got {value!r}")
+
+
+def _as_int(value, column: str, where: str) -> int:
+    if isinstance(value, bool):
+        raise ValueError(f"{where}: column {column!r} must be an integer, got {value!r}")
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: column {column!r} must be an integer, got {value!r}") from None
+    if not number.is_integer():
+        raise ValueError(f"{where}: column {column!r} must be an integer, got {value!r}")
+    return int(number)
+
+
+def exclusion_rules(include_debug: bool, include_incomplete: bool, exclude_synthetic: bool, n_actions: int) -> list[str]:
+    """The exclusion rules in words, as stated in replay.json and replay.md."""
+    return [
+        "debug participants (platform debug or debug=true) are "
+        + ("included (--include-debug)" if include_debug else "excluded (use --include-debug to keep them)"),
+        f"incomplete sessions (fewer than the study's {n_actions} labels) are "
+        + ("included (--include-incomplete)" if include_incomplete else "excluded (use --include-incomplete to keep them)"),
+        "synthetic participants (platform synthetic, from simulate-crowd) are "
+        + ("excluded (--exclude-synthetic)" if exclude_synthetic else "included and counted separately (use --exclude-synthetic to drop them)"),
+    ]
+
+
+def select_labels(
+    rows: Iterable[Mapping],
+    study: StudyDefinition,
+    *,
+    include_debug: bool = False,
+    include_incomplete: bool = False,
+    exclude_synthetic: bool = False,
+    source: str = "labels",
+) -> LabelSet:
+    """Validate export rows against ``study`` and apply the exclusion rules.
+
+    ``rows`` are the server's label-export rows (CSV strings, JSON values or
+    :func:`app.export.export_label_rows` dicts). Raises ValueError (one line,
+    naming ``source`` and the row) on a missing column, a bad value, a duplicate
+    or a row that does not match the study's labelled actions.
+    """
+    actions = study.labelled_actions()
+    by_clip_step = {(la.clip, la.step): i for i, la in enumerate(actions)}
+    per_participant: dict[str, dict] = {}
+    for number, row in enumerate(rows, start=1):
+        where = f"{source} row {number}"
+        if number == 1:
+            missing = [c for c in REQUIRED_COLUMNS if c not in row]
+            if missing:
+                raise ValueError(f"{source}: missing column(s) {', '.join(missing)} (is this a label export?)")
+        missing = [c for c in REQUIRED_COLUMNS if c not in row]
+        if missing:
+            raise ValueError(f"{where}: missing {', '.join(missing)}")
+        clip, step = _as_int(row["clip"], "clip", where), _as_int(row["step"], "step", where)
+        index = by_clip_step.get((clip, step))
+        if index is None:
+            raise ValueError(f"{where}: clip {clip} step {step} is not a labelled action of study {study.id!r}")
+        la = actions[index]
+        state = (_as_int(row["state_x"], "state_x", where), _as_int(row["state_y"], "state_y", where))
+        action = _as_int(row["action"], "action", where)
+        oracle = _as_bool(row["oracle_good"], "oracle_good", where)
+        if state != la.state or action != la.action or oracle != la.oracle_good:
+            raise ValueError(
+                f"{where}: clip {clip} step {step} is state {state} action {action} oracle_good {oracle}, "
+                f"but study {study.id!r} has {la.state} {la.action} {la.oracle_good} (labels from another study?)"
+            )
+        label = str(row["label"]).strip()
+        if label not in DELTA_OF_LABEL:
+            raise ValueError(f"{where}: label must be good, bad or not_sure, got {row['label']!r}")
+        name = str(row["participant"])
+        p = per_participant.setdefault(
+            name,
+            {
+                "platform": str(row["platform"]),
+                "synthetic": False,
+                "debug": False,
+                "labels": {},
+            },
+        )
+        p["synthetic"] |= _as_bool(row["synthetic"], "synthetic", where) or row["platform"] == "synthetic"
+        p["debug"] |= _as_bool(row["debug"], "debug", where) or row["platform"] == "debug"
+        if index in p["labels"]:
+            raise ValueError(f"{where}: participant {name!r} labels clip {clip} step {step} twice")
+        p["labels"][index] = DELTA_OF_LABEL[label]
+
+    excluded = {"debug": 0, "incomplete": 0, "synthetic": 0}
+    kept: list[tuple[str, dict]] = []
+    for name, p in per_participant.items():
+        if p["debug"] and not include_debug:
+            excluded["debug"] += 1
+        elif len(p["labels"]) < len(actions) and not include_incomplete:
+            excluded["incomplete"] += 1
+        elif p["synthetic"] and exclude_synthetic:
+            excluded["synthetic"] += 1
+        else:
+            kept.append((name, p))
+    participant, action_index, delta = [], [], []
+    for i, (_, p) in enumerate(kept):
+        for index in sorted(p["labels"]):
+            participant.append(i)
+            action_index.append(index)
+            delta.append(p["labels"][index])
+    exclusions = {
+        "rules": exclusion_rules(include_debug, include_incomplete, exclude_synthetic, len(actions)),
+        "include_debug": include_debug,
+        "include_incomplete": include_incomplete,
+        "exclude_synthetic": exclude_synthetic,
+        "participants_seen": len(per_participant),
+        "participants_excluded": excluded,
+        "participants_included": len(kept),
+        "synthetic_included": sum(p["synthetic"] for _, p in kept),
+        "debug_included": sum(p["debug"] for _, p in kept),
+    }
+    return LabelSet(
+        participants=tuple(name for name, _ in kept),
+        platforms=tuple(p["platform"] for _, p in kept),
+        synthetic=tuple(bool(p["synthetic"]) for _, p in kept),
+        participant=np.array(participant, dtype=np.int64),
+        action_index=np.array(action_index, dtype=np.int64),
+        delta=np.array(delta, dtype=np.int64),
+        exclusions=exclusions,
+    )
+
+
+def read_label_file(path: str | Path) -> tuple[list[dict], str]:
+    """Rows of a label export file (CSV or JSON Lines) and the file's SHA-256.
+
+    The format is chosen by extension (``.csv``, ``.jsonl``/``.ndjson``/``.json``),
+    else by content (a first character ``{`` means JSON Lines). Raises ValueError
+    (one line) on a missing, unreadable or malformed file.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise ValueError(f"labels file not found: {path}") from None
+    except OSError as e:
+        raise ValueError(f"cannot read labels file {path}: {e.strerror or e}") from None
+    digest = hashlib.sha256(data).hexdigest()
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise ValueError(f"labels file {path} is not UTF-8 text") from None
+    suffix = path.suffix.lower()
+    is_jsonl = suffix in (".jsonl", ".ndjson", ".json") or (suffix != ".csv" and text.lstrip().startswith("{"))
+    rows: list[dict] = []
+    if is_jsonl:
+        for number, line in enumerate(text.splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"labels file {path} line {number} is not JSON: {e.msg}") from None
+            if not isinstance(row, dict):
+                raise ValueError(f"labels file {path} line {number} is not a JSON object")
+            rows.append(row)
+    else:
+        reader = csv.DictReader(io.StringIO(text))
+        if not reader.fieldnames:
+            raise ValueError(f"labels file {path} is empty (no CSV header)")
+        rows = [dict(r) for r in reader]
+    if not rows:
+        raise ValueError(f"labels file {path} has no label rows")
+    return rows, digest
+
+
+def rows_digest(rows: Sequence[Mapping]) -> str:
+    """SHA-256 of the rows' canonical JSON (keys sorted, values as text), independent of row order."""
+    canonical = sorted(json.dumps({k: str(v) for k, v in r.items()}, sort_keys=True) for r in rows)
+    return hashlib.sha256("\n".join(canonical).encode()).hexdigest()
+
+
+# --- the whole replay ------------------------------------------------------------------------
+
+
+def replay_report(
+    classifiers,
+    labels: LabelSet,
+    study: StudyDefinition,
+    grid: int,
+    features: str,
+    seed: int = 0,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+) -> dict:
+    """The content of replay.json without inputs/config/versions (added by the writer).
+
+    Overall, per participant, per labelled action (clip × step; the paper's 12)
+    and per grid cell (the state the action starts from).
+    """
+    actions = study.labelled_actions()
+    if labels.delta.size == 0:
+        raise ValueError("no labels left to replay after the exclusion rules: " + "; ".join(labels.exclusions["rules"]))
+    states = np.array([la.state for la in actions], dtype=np.int64)[labels.action_index]
+    action_ids = np.array([la.action for la in actions], dtype=np.int64)[labels.action_index]
+    oracle = np.array([la.oracle_good for la in actions], dtype=bool)[labels.action_index]
+    cells = sorted({la.state for la in actions})
+    cell_of_action = np.array([cells.index(la.state) for la in actions], dtype=np.int64)
+    groupings = {
+        "overall": (np.zeros_like(labels.delta), 1),
+        "participant": (labels.participant, len(labels.participants)),
+        "action": (labels.action_index, len(actions)),
+        "cell": (cell_of_action[labels.action_index], len(cells)),
+    }
+    counts = replay_counts(classifiers, states, action_ids, labels.delta, oracle, groupings, grid, features)
+    overall = group_summaries(counts["overall"], seed, n_resamples)[0]
+    per_participant = []
+    for name, platform, synthetic, summary in zip(
+        labels.participants, labels.platforms, labels.synthetic, group_summaries(counts["participant"], seed, n_resamples)
+    ):
+        per_participant.append({"participant": name, "platform": platform, "synthetic": synthetic, **summary})
+    per_action = []
+    for la, summary in zip(actions, group_summaries(counts["action"], seed, n_resamples)):
+        per_action.append({**_action_fields(la), **summary})
+    per_cell = [
+        {"cell": list(cell), **summary} for cell, summary in zip(cells, group_summaries(counts["cell"], seed, n_resamples))
+    ]
+    return {
+        "participants": len(labels.participants),
+        "labels": int(labels.delta.size),
+        "classifiers": int(counts["overall"].after.shape[1]),
+        **overall,
+        "exclusions": labels.exclusions,
+        "per_participant": per_participant,
+        "per_action": per_action,
+        "per_cell": per_cell,
+        "paper": PAPER_FIGURES,
+    }
+
+
+def _action_fields(la: LabelledAction) -> dict:
+    return {
+        "clip": la.clip,
+        "path": la.path,
+        "step": la.step,
+        "state": list(la.state),
+        "action": la.action,
+        "action_name": la.action_name,
+        "next_state": list(la.next_state),
+        "oracle_good": la.oracle_good,
+        "told_good": la.told_good,
+    }
+
+
+# --- outputs --------------------------------------------------------------------------------
+
+REPLAY_FORMAT = "clear-study-replay/1"
+
+#: Files a replay directory holds; replay.json is written last.
+REPLAY_FILES: tuple[str, ...] = ("replay.md", "grid.svg", "grid.png", "actions.png", "replay.json")
+
+DEFINITIONS: dict[str, str] = {
+    "correct": "a label is correct iff it agrees with the true-goal oracle: good iff the move brings the "
+    "gripper closer to the true goal in Manhattan distance",
+    "accuracy_before": "correct labels / labels that are not 'not sure'",
+    "accuracy_after": "correct feedback / (classifier x label) instances kept or inverted; an inverted label counts as its opposite",
+    "accuracy_added": "ADD instances whose sign (+ rise, - fall) agrees with the oracle / ADD instances",
+    "rates": "instances of each decision / all (classifier x label) instances",
+    "ci95": "95% percentile bootstrap over the classifiers (whole classifiers resampled, counts pooled)",
+    "classifier_range95": "2.5th-97.5th percentile of the per-classifier values",
+}
+
+
+def full_report(report: dict, inputs: dict, config: dict, versions: dict) -> dict:
+    """replay.json: the headline figures first, then groups, then inputs, config and versions."""
+    head = ("counts", "rates", "accuracy_before", "accuracy_after", "accuracy_added", "ci95", "classifier_range95",
+            "instances", "participants", "labels", "classifiers", "exclusions", "paper")  # fmt: skip
+    out = {"format": REPLAY_FORMAT}
+    out.update({k: report[k] for k in head})
+    out["definitions"] = DEFINITIONS
+    out.update({k: report[k] for k in ("per_participant", "per_action", "per_cell")})
+    out.update({"inputs": inputs, "config": config, "versions": versions})
+    return out
+
+
+def ground_truth_markdown(study: StudyDefinition) -> str:
+    """The study's labelled actions with the true-goal and told-goal oracles, as a markdown table."""
+    told = study.told_object.name
+    rows = [
+        f"| clip | path | step | state | action | next state | true-goal oracle | {study.told_goal} ({told}) oracle | agree |",
+        "|---:|---|---:|---|---|---|---|---|---|",
+    ]
+    agree = 0
+    for a in study.labelled_actions():
+        same = a.oracle_good == a.told_good
+        agree += same
+        rows.append(
+            f"| {a.clip} | {a.path} | {a.step} | ({a.state[0]}, {a.state[1]}) | {a.action_name} | "
+            f"({a.next_state[0]}, {a.next_state[1]}) | {'good' if a.oracle_good else 'bad'} | "
+            f"{'good' if a.told_good else 'bad'} | {'yes' if same else '**no**'} |"
+        )
+    n = len(study.labelled_actions())
+    rows += ["", f"A participant labelling perfectly toward the {told} is right on {agree} of {n}."]
+    return "\n".join(rows)
+
+
+def _pct(value: float | None, digits: int = 1) -> str:
+    return "n/a" if value is None else f"{100 * value:.{digits}f}%"
+
+
+def _ci(pair) -> str:
+    low, high = pair
+    return "n/a" if low is None or high is None else f"[{100 * low:.1f}, {100 * high:.1f}]"
+
+
+def replay_markdown(report: dict, study: StudyDefinition | None = None) -> str:
+    """replay.md: a readable report with the paper's figures beside ours."""
+    paper = report["paper"]
+    counts, rates = report["counts"], report["rates"]
+    passed = counts["keep"] + counts["invert"]
+    lines = [
+        "# CLEAR replay of the collected labels",
+        "",
+        f"{report['participants']} participants, {report['labels']} labels, {report['classifiers']} pretrained "
+        f"classifiers: {report['instances']:,} (classifier × label) instances.",
+        "",
+        "## Our figures beside the paper's (Section V-B)",
+        "",
+        "| | paper | ours | 95% CI over classifiers |",
+        "|---|---:|---:|---|",
+        f"| participants × labels | {paper['participants']} × 12 = {paper['labels']} | {report['participants']} participants, {report['labels']} labels | |",
+        f"| instances (labels × classifiers) | {paper['instances']:,} | {report['instances']:,} | |",
+        f"| kept or inverted | {paper['kept']:,} ({_pct(paper['kept'] / paper['instances'])}) | {passed:,} ({_pct(rates['kept_or_inverted'])}) | {_ci(report['ci95']['kept_or_inverted'])} |",
+        f"| of which kept | | {counts['keep']:,} ({_pct(rates['keep'])}) | {_ci(report['ci95']['keep'])} |",
+        f"| of which inverted | | {counts['invert']:,} ({_pct(rates['invert'])}) | {_ci(report['ci95']['invert'])} |",
+        f"| discarded | {paper['discarded']:,} ({_pct(paper['discarded'] / paper['instances'])}) | {counts['discard']:,} ({_pct(rates['discard'])}) | {_ci(report['ci95']['discard'])} |",
+        f"| added (not sure) | | {counts['add']:,} ({_pct(rates['add'])}) | {_ci(report['ci95']['add'])} |",
+        f"| accuracy before filtering | {_pct(paper['accuracy_before'])} | {_pct(report['accuracy_before'])} | (does not depend on the classifiers) |",
+        f"| accuracy of kept or inverted feedback | {_pct(paper['accuracy_after'])} | {_pct(report['accuracy_after'])} | {_ci(report['ci95']['accuracy_after'])} |",
+        "",
+        "The paper's \"kept\" (8,580 of 12,000) is read as kept or inverted: it reports no inverted count and "
+        "8,580 + 3,420 = 12,000.",
+        f"One classifier alone gives an accuracy after filtering in {_ci(report['classifier_range95']['accuracy_after'])} "
+        "(2.5th-97.5th percentile over the classifiers).",
+        "",
+        "## Definitions",
+        "",
+        *[f"- **{k}**: {v}." for k, v in DEFINITIONS.items()],
+        "",
+        "## Exclusion rules",
+        "",
+        *[f"- {rule}" for rule in report["exclusions"]["rules"]],
+        "",
+        f"Participants seen {report['exclusions']['participants_seen']}, included "
+        f"{report['exclusions']['participants_included']} (synthetic {report['exclusions']['synthetic_included']}, "
+        f"debug {report['exclusions']['debug_included']}); excluded: "
+        + ", ".join(f"{k} {v}" for k, v in report["exclusions"]["participants_excluded"].items())
+        + ".",
+        "",
+        "## Per labelled action",
+        "",
+        "| clip | step | state | action | next | true goal | told goal | labels | before | kept | inverted | discarded | added | after | 95% CI |",
+        "|---:|---:|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for a in report["per_action"]:
+        lines.append(
+            f"| {a['clip']} | {a['step']} | ({a['state'][0]}, {a['state'][1]}) | {a['action_name']} | "
+            f"({a['next_state'][0]}, {a['next_state'][1]}) | {'good' if a['oracle_good'] else 'bad'} | "
+            f"{'good' if a['told_good'] else 'bad'} | {a['labels']} | {_pct(a['accuracy_before'])} | "
+            f"{_pct(a['rates']['keep'])} | {_pct(a['rates']['invert'])} | {_pct(a['rates']['discard'])} | "
+            f"{_pct(a['rates']['add'])} | {_pct(a['accuracy_after'])} | {_ci(a['ci95']['accuracy_after'])} |"
+        )
+    lines += [
+        "",
+        "## Per grid cell (the state an action starts from)",
+        "",
+        "| cell | labels | before | after | 95% CI | discarded |",
+        "|---|---:|---:|---:|---|---:|",
+    ]
+    for c in report["per_cell"]:
+        lines.append(
+            f"| ({c['cell'][0]}, {c['cell'][1]}) | {c['labels']} | {_pct(c['accuracy_before'])} | "
+            f"{_pct(c['accuracy_after'])} | {_ci(c['ci95']['accuracy_after'])} | {_pct(c['rates']['discard'])} |"
+        )
+    lines += [
+        "",
+        "## Per participant",
+        "",
+        "| participant | platform | synthetic | labels | before | after | 95% CI | discarded |",
+        "|---|---|---|---:|---:|---:|---|---:|",
+    ]
+    for p in report["per_participant"]:
+        lines.append(
+            f"| {p['participant']} | {p['platform']} | {'yes' if p['synthetic'] else 'no'} | {p['labels']} | "
+            f"{_pct(p['accuracy_before'])} | {_pct(p['accuracy_after'])} | {_ci(p['ci95']['accuracy_after'])} | "
+            f"{_pct(p['rates']['discard'])} |"
+        )
+    if study is not None:
+        lines += ["", "## Ground truth of the labelled actions", "", ground_truth_markdown(study)]
+    inputs = report.get("inputs", {})
+    if inputs:
+        lines += ["", "## Inputs", ""] + [f"- {k}: `{v}`" for k, v in inputs.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _cell_values(report: dict, grid: int, key: str) -> np.ndarray:
+    """``(grid, grid)`` array indexed ``[y, x]`` of a per-cell statistic, NaN where no label starts."""
+    values = np.full((grid, grid), np.nan)
+    for c in report["per_cell"]:
+        v = c[key]
+        values[c["cell"][1], c["cell"][0]] = np.nan if v is None else v
+    return values
+
+
+def _accuracy_colour(value: float) -> str:
+    """Red (0) through yellow (0.5) to green (1), as #rrggbb."""
+    value = min(1.0, max(0.0, value))
+    red = 220 if value < 0.5 else int(220 - (value - 0.5) * 2 * 180)
+    green = int(60 + value * 2 * 140) if value < 0.5 else 200
+    return f"#{red:02x}{green:02x}50"
+
+
+def grid_svg(report: dict, study: StudyDefinition, cell_px: int = 64) -> str:
+    """An inline SVG of the study grid: per cell, accuracy before → after, coloured by after.
+
+    y grows upward (N = +y) as in the study definition. The true goal is outlined in
+    the goal object's colour, the distractor in the distractor's, the start dashed.
+    """
+    from html import escape
+
+    n = study.grid_size
+    size = n * cell_px
+    by_cell = {tuple(c["cell"]): c for c in report["per_cell"]}
+
+    def rgb(obj) -> str:
+        r, g, b, _ = obj.rgba
+        return f"#{int(r * 255):02x}{int(g * 255):02x}{int(b * 255):02x}"
+
+    parts = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {size + 2} {size + 2}" width="{size + 2}" '
+        f'height="{size + 2}" role="img" aria-label="accuracy before and after CLEAR per grid cell">'
+    ]
+    for x in range(n):
+        for y in range(n):
+            left, top = 1 + x * cell_px, 1 + (n - 1 - y) * cell_px
+            c = by_cell.get((x, y))
+            fill = "#eeeeee" if c is None or c["accuracy_after"] is None else _accuracy_colour(c["accuracy_after"])
+            title = f"({x}, {y})"
+            if c is not None:
+                title += (
+                    f": {c['labels']} labels, before {_pct(c['accuracy_before'])}, after {_pct(c['accuracy_after'])} "
+                    f"(95% CI {_ci(c['ci95']['accuracy_after'])}), discarded {_pct(c['rates']['discard'])}"
+                )
+            parts.append(
+                f'<rect x="{left}" y="{top}" width="{cell_px}" height="{cell_px}" fill="{fill}" stroke="#999">'
+                f"<title>{escape(title)}</title></rect>"
+            )
+            parts.append(
+                f'<text x="{left + 3}" y="{top + 11}" font-size="9" fill="#555">{x},{y}</text>'
+            )
+            if c is not None:
+                parts.append(
+                    f'<text x="{left + cell_px / 2}" y="{top + cell_px / 2}" font-size="11" text-anchor="middle">'
+                    f"{escape(_pct(c['accuracy_before'], 0))}</text>"
+                    f'<text x="{left + cell_px / 2}" y="{top + cell_px / 2 + 15}" font-size="12" font-weight="bold" '
+                    f'text-anchor="middle">→ {escape(_pct(c["accuracy_after"], 0))}</text>'
+                )
+    marks = [(study.goal, rgb(study.objects["goal"]), "", "true goal"),
+             (study.distractor, rgb(study.objects["distractor"]), "", "distractor"),
+             (study.start, "#333333", ' stroke-dasharray="4 3"', "start")]  # fmt: skip
+    for (x, y), colour, dash, name in marks:
+        left, top = 1 + x * cell_px, 1 + (n - 1 - y) * cell_px
+        parts.append(
+            f'<rect x="{left + 2}" y="{top + 2}" width="{cell_px - 4}" height="{cell_px - 4}" fill="none" '
+            f'stroke="{colour}" stroke-width="3"{dash}><title>{escape(name)} ({x}, {y})</title></rect>'
+        )
+        if name != "start":
+            parts.append(
+                f'<text x="{left + cell_px / 2}" y="{top + cell_px / 2 + 4}" font-size="10" text-anchor="middle" '
+                f'fill="{colour}">{escape(name)}</text>'
+            )
+    parts.append("</svg>")
+    return "".join(parts)
+
+
+def _figure():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    return Figure
+
+
+def _png(fig) -> bytes:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", metadata={"Software": None})
+    return buffer.getvalue()
+
+
+def grid_png(report: dict, study: StudyDefinition) -> bytes:
+    """Two 6×6 heat maps: accuracy before and after filtering per cell (the state an action starts from)."""
+    Figure = _figure()
+    n = study.grid_size
+    fig = Figure(figsize=(9.0, 4.4), dpi=100)
+    axes = fig.subplots(1, 2)
+    for ax, key, title in zip(axes, ("accuracy_before", "accuracy_after"), ("before filtering", "kept or inverted")):
+        values = _cell_values(report, n, key)
+        image = ax.imshow(np.ma.masked_invalid(values), origin="lower", cmap="RdYlGn", vmin=0, vmax=1)
+        for y in range(n):
+            for x in range(n):
+                if np.isfinite(values[y, x]):
+                    ax.text(x, y, f"{100 * values[y, x]:.0f}%", ha="center", va="center", fontsize=8)
+        for (x, y), colour, label in ((study.goal, "red", "goal"), (study.distractor, "blue", "distractor")):
+            ax.add_patch(_square(x, y, colour))
+            ax.text(x, y - 0.38, label, ha="center", va="center", fontsize=6, color=colour)
+        ax.set_xticks(range(n))
+        ax.set_yticks(range(n))
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.set_title(f"Accuracy {title}")
+    fig.colorbar(image, ax=axes, fraction=0.03)
+    return _png(fig)
+
+
+def _square(x: int, y: int, colour: str):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor=colour, linewidth=2)
+
+
+def actions_png(report: dict) -> bytes:
+    """Bars per labelled action: accuracy before and after filtering (95% CI over classifiers), discard rate."""
+    Figure = _figure()
+    actions = report["per_action"]
+    fig = Figure(figsize=(10.0, 4.2), dpi=100)
+    ax = fig.subplots()
+    xs = np.arange(len(actions))
+    before = [np.nan if a["accuracy_before"] is None else a["accuracy_before"] for a in actions]
+    after = [np.nan if a["accuracy_after"] is None else a["accuracy_after"] for a in actions]
+    low = [a["ci95"]["accuracy_after"][0] for a in actions]
+    high = [a["ci95"]["accuracy_after"][1] for a in actions]
+    err = np.array(
+        [[0 if lo is None or np.isnan(v) else v - lo for v, lo in zip(after, low)],
+         [0 if hi is None or np.isnan(v) else hi - v for v, hi in zip(after, high)]]
+    )  # fmt: skip
+    ax.bar(xs - 0.27, before, 0.27, label="before filtering")
+    ax.bar(xs, after, 0.27, yerr=err, capsize=2, label="kept or inverted (95% CI)")
+    ax.bar(xs + 0.27, [a["rates"]["discard"] or 0 for a in actions], 0.27, label="discard rate", color="#999999")
+    ax.set_xticks(xs)
+    ax.set_xticklabels(
+        [f"{a['clip']}.{a['step']} ({a['state'][0]},{a['state'][1]}) {a['action_name']}\n"
+         f"{'good' if a['oracle_good'] else 'bad'}" for a in actions],
+        fontsize=7,
+    )  # fmt: skip
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("fraction")
+    ax.set_title("Per labelled action (clip.step, state, action, true-goal oracle)")
+    ax.legend(fontsize="small", loc="upper right")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def write_replay(report: dict, study: StudyDefinition, out: str | Path) -> dict:
+    """Write :data:`REPLAY_FILES` into ``out`` (replay.json last); ``report`` is :func:`full_report`'s."""
+    from pipeline.experiment import check_writable, json_bytes, write_atomic
+
+    out = Path(out)
+    check_writable(out)
+    write_atomic(out / "replay.md", replay_markdown(report, study).encode())
+    write_atomic(out / "grid.svg", grid_svg(report, study).encode())
+    write_atomic(out / "grid.png", grid_png(report, study))
+    write_atomic(out / "actions.png", actions_png(report))
+    write_atomic(out / "replay.json", json_bytes(report))
+    return report

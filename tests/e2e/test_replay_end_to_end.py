@@ -1,0 +1,70 @@
+"""Pretrain at a tiny budget, a synthetic crowd against the real server, then replay from its database.
+
+The server is ``clear-study serve --no-render`` in a subprocess on a free loopback
+port (placeholder clips, SQLite in a temp DATA_DIR); the crowd is the real
+``clear-study simulate-crowd`` command, which uses only the HTTP API.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import re
+import subprocess
+
+import httpx
+import pytest
+
+from app.media import write_placeholder_media
+from pipeline.crowd import draw_crowd
+from pipeline.pretrain import PretrainConfig, pretrain, write_pretrained
+from pipeline.study import load_study
+from tests.live_server import CLEAR_STUDY, LiveServer
+
+PARTICIPANTS = 6
+RUNS = 4
+ADMIN_TOKEN = "replay-e2e-admin-token-0123"
+
+
+def test_crowd_through_the_server_then_replay_from_the_database(tmp_path):
+    study = load_study()
+    classifiers = tmp_path / "classifiers"
+    write_pretrained(pretrain(study, PretrainConfig(runs=RUNS, episodes=15, seed=3, ps_C=())), study, classifiers)
+
+    data_dir = tmp_path / "data"
+    write_placeholder_media(study, data_dir / "media")
+    db_url = f"sqlite:///{data_dir / 'clear_study.sqlite'}"
+    env = {"DATA_DIR": str(data_dir), "DATABASE_URL": db_url, "ADMIN_TOKEN": ADMIN_TOKEN, "ENVIRONMENT": "development"}
+    with LiveServer(tmp_path / "server.log", env) as server:
+        crowd = subprocess.run(
+            [str(CLEAR_STUDY), "simulate-crowd", "--participants", str(PARTICIPANTS), "--accuracy", "0.575",
+             "--seed", "8", "--url", server.url, "--concurrency", "3"],
+            capture_output=True, text=True, env={**os.environ, **env}, timeout=120,
+        )  # fmt: skip
+        assert crowd.returncode == 0, crowd.stderr
+        export = httpx.get(f"{server.url}/admin/export/labels.csv", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"})
+        assert export.status_code == 200
+    exported = list(csv.DictReader(io.StringIO(export.text)))
+    assert len(exported) == PARTICIPANTS * 12
+    assert {(r["platform"], r["synthetic"], r["status"]) for r in exported} == {("synthetic", "true", "completed")}
+
+    printed = re.search(r"(\d+) participants completed, (\d+) labels sent.*realised accuracy ([0-9.]+)", crowd.stdout)
+    assert printed and int(printed[1]) == PARTICIPANTS and int(printed[2]) == PARTICIPANTS * 12
+    expected_accuracy = draw_crowd(study, PARTICIPANTS, 0.575, seed=8).realised_accuracy()
+    assert float(printed[3]) == pytest.approx(expected_accuracy, abs=1e-4)
+
+    out = tmp_path / "replay"
+    replay = subprocess.run(
+        [str(CLEAR_STUDY), "replay", "--classifiers", str(classifiers), "--db", db_url, "--out", str(out)],
+        capture_output=True, text=True, env={**os.environ, **env}, timeout=120,
+    )  # fmt: skip
+    assert replay.returncode == 0, replay.stderr
+    report = json.loads((out / "replay.json").read_text())
+    assert report["participants"] == PARTICIPANTS and report["classifiers"] == RUNS
+    assert sum(report["counts"].values()) == report["instances"] == PARTICIPANTS * 12 * RUNS
+    assert report["accuracy_before"] == pytest.approx(expected_accuracy, abs=1e-12)
+    assert report["exclusions"]["synthetic_included"] == PARTICIPANTS
+    assert all(p["synthetic"] and p["platform"] == "synthetic" for p in report["per_participant"])
+    assert report["inputs"]["source"] == "database"

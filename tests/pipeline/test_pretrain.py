@@ -1,0 +1,93 @@
+"""Pretraining on the human-study task: the task, deterministic files, safe loading, sklearn equality."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.clear import encode_features
+from pipeline.pretrain import PretrainConfig, load_classifiers, pretrain, study_task, write_pretrained
+from pipeline.study import load_study
+
+STUDY = load_study()
+TINY = PretrainConfig(runs=4, episodes=12, seed=11, ps_C=(0.25, 0.8))
+
+
+@pytest.fixture(scope="module")
+def pretrained_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("classifiers")
+    write_pretrained(pretrain(STUDY, TINY), STUDY, out)
+    return out
+
+
+def test_the_task_is_the_study_definition():
+    task = study_task(STUDY)
+    assert (task.grid, task.start, task.goal, task.distractor, task.steps) == (6, (0, 2), (2, 1), (2, 3), 7)
+    assert task.end_at_goal is False and len(task.actions) == 9
+
+
+def test_outputs_and_manifest(pretrained_dir):
+    names = sorted(p.name for p in pretrained_dir.iterdir())
+    assert names == ["classifiers.npz", "curves.npz", "fig6.png", "manifest.json"]
+    manifest = json.loads((pretrained_dir / "manifest.json").read_text())
+    assert manifest["seed"] == 11 and manifest["config"]["runs"] == 4
+    assert manifest["config"]["clear"]["features"] == manifest["classifiers"]["feature_encoding"]["features"] == "onehot"
+    assert manifest["teacher"]["believes_goal_is"] == [2, 3]
+    assert manifest["curves"]["keys"] == ["clear", "q", "ps-0.25", "ps-0.8"]
+    assert manifest["study"]["digest"] == STUDY.digest()
+    assert "numpy" in manifest["versions"] and "scikit-learn" in manifest["versions"]
+    with np.load(pretrained_dir / "curves.npz", allow_pickle=False) as curves:
+        assert curves["clear"].shape == (4, 12)
+    with np.load(pretrained_dir / "classifiers.npz", allow_pickle=False) as arrays:
+        assert arrays["class_count"].shape == (4, 3)
+        assert arrays["feature_count"].shape == (4, 3, 2 * 6 + 9)
+        assert arrays["classes"].tolist() == [0, 1, 2]
+
+
+def test_same_seed_gives_identical_files(pretrained_dir, tmp_path):
+    write_pretrained(pretrain(STUDY, TINY), STUDY, tmp_path)
+    for name in ("classifiers.npz", "curves.npz", "fig6.png", "manifest.json"):
+        assert (tmp_path / name).read_bytes() == (pretrained_dir / name).read_bytes(), name
+
+
+def test_loaded_classifiers_equal_sklearn_multinomial_nb(pretrained_dir):
+    from sklearn.naive_bayes import MultinomialNB
+
+    loaded = load_classifiers(pretrained_dir)
+    assert loaded.study == STUDY and (loaded.grid, loaded.features) == (6, "onehot")
+    actions = STUDY.labelled_actions()
+    X = encode_features(np.array([a.state for a in actions]), np.array([a.action for a in actions]), 6, "onehot")
+    rng = np.random.default_rng(0)
+    X = np.vstack([X, rng.integers(0, 3, size=(20, X.shape[1])).astype(float)])
+    batched = loaded.classifiers.predict_proba(X)
+    for r in range(4):
+        model = loaded.classifiers.to_sklearn(r)
+        assert type(model) is MultinomialNB
+        np.testing.assert_allclose(model.predict_proba(X), batched[r], atol=1e-12, rtol=0)
+
+
+def test_a_changed_file_is_refused(pretrained_dir, tmp_path):
+    for name in ("classifiers.npz", "manifest.json"):
+        (tmp_path / name).write_bytes((pretrained_dir / name).read_bytes())
+    data = bytearray((tmp_path / "classifiers.npz").read_bytes())
+    data[-100] ^= 1
+    (tmp_path / "classifiers.npz").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="does not match its manifest") as err:
+        load_classifiers(tmp_path)
+    assert "\n" not in str(err.value)
+
+
+def test_missing_directory_and_manifest(tmp_path):
+    with pytest.raises(ValueError, match="classifiers directory not found"):
+        load_classifiers(tmp_path / "nope")
+    with pytest.raises(ValueError, match="no manifest.json"):
+        load_classifiers(tmp_path)
+
+
+def test_bad_config_values():
+    with pytest.raises(ValueError, match="--runs"):
+        PretrainConfig(runs=0)
+    with pytest.raises(ValueError, match="--ps-c 1.5"):
+        PretrainConfig(ps_C=(1.5,))
