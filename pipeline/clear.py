@@ -1,0 +1,202 @@
+"""CLEAR (Section III): label trajectories by the learning curve, filter feedback by prediction.
+
+Where Section III is silent, :class:`CLEARConfig` names the choice; :data:`CLEAR_OPTIONS`
+lists each named option's allowed values (the first is the default).
+
+The classifier's classes are :data:`pipeline.nb.CLEAR_CLASSES` = (fall, stagnate, rise),
+indices 0, 1, 2. ``pred_s`` is the argmax of ``predict_proba``; ties go to the lowest
+index (numpy's argmax), i.e. fall before stagnate before rise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from pipeline.nb import FALL, RISE, STAGNATE
+
+#: Filter decisions, by code.
+DECISIONS: tuple[str, ...] = ("KEEP", "INVERT", "ADD", "DISCARD")
+KEEP, INVERT, ADD, DISCARD = 0, 1, 2, 3
+
+#: The named interpretation options and their allowed values; the first value is the default.
+CLEAR_OPTIONS: dict[str, tuple[str, ...]] = {
+    "features": ("onehot", "raw"),
+    "before_training": ("discard", "keep"),
+    "initial_r": ("observed", "zero"),
+    "first_episode_label": ("rule", "skip"),
+}
+
+
+@dataclass(frozen=True)
+class CLEARConfig:
+    """CLEAR's settings: the paper's numbers and the named choices where it is silent."""
+
+    features: str = "onehot"
+    """State-action features fed to the classifier. "onehot" (default): one-hot x, one-hot y
+    and one-hot action (2N + A features). Multinomial NB models counts, so a raw coordinate
+    would act as "x occurrences of feature x": the one-hot encoding lets the model learn
+    each row, column and action separately, which is what a good/bad region needs.
+    "raw": the three counts x, y, action index, the literal "x-y gripper position ... along
+    with the current action" of Section III."""
+
+    before_training: str = "discard"
+    """What CLEAR returns before the classifier has any sample. "discard" (default): 0,
+    i.e. DISCARD; CLEAR has no prediction, and Fig. 1 withholds feedback when CLEAR is
+    unsure. "keep": Δ unchanged (Policy Shaping with C on the raw feedback)."""
+
+    initial_r: str = "observed"
+    """Initial R_max and R_min. "observed" (default): they are the largest and smallest
+    return seen so far, -inf and +inf before the first episode (the text defines R_max
+    as the best trajectory's return, so nothing is assumed before one exists).
+    "zero": both start at 0 and traj_m empty, as a plain variable initialisation would."""
+
+    first_episode_label: str = "rule"
+    """How episode 1 is labelled. "rule" (default): by the same rule as every episode
+    (with initial_r "observed" that is rise, since R_1 > R_max = -inf). "skip": episode 1
+    only initialises R_max = R_min = R_1 and traj_m; it trains nothing (no learning curve
+    exists yet to have a slope)."""
+
+    C: float = 0.8
+    """Policy Shaping trust in CLEAR's filtered feedback (Section IV: 0.8)."""
+
+    add_scale: float = 0.5
+    """ADD returns ±add_scale·probs[pred] (Section III: f = probs[pred]/2)."""
+
+    alpha: float = 1.0
+    """Laplace smoothing of the naive Bayes classifier (sklearn's default; the paper's
+    footnote uses sklearn's MultinomialNB without naming any parameter)."""
+
+    def __post_init__(self) -> None:
+        for name, allowed in CLEAR_OPTIONS.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"CLEAR option {name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.C <= 1.0:
+            raise ValueError(f"C must be in [0, 1], got {self.C}")
+        if self.add_scale < 0:
+            raise ValueError(f"add_scale must be non-negative, got {self.add_scale}")
+        if self.alpha <= 0:
+            raise ValueError(f"alpha must be positive, got {self.alpha}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def n_features(grid: int, n_actions: int, features: str) -> int:
+    """Length F of a feature vector."""
+    return 2 * grid + n_actions if features == "onehot" else 3
+
+
+def encode_sparse(cells: np.ndarray, actions: np.ndarray, grid: int,
+                  features: str) -> tuple[np.ndarray, np.ndarray]:
+    """The three non-zero features of each sample: ``(index, value)``, each ``(..., 3)``.
+
+    ``cells``: ``(..., 2)`` (x, y); ``actions``: ``(...,)`` positions in the task's action
+    list. "onehot": indices x, N + y, 2N + action with value 1; "raw": indices 0, 1, 2
+    with values x, y, action.
+    """
+    cells = np.asarray(cells)
+    actions = np.asarray(actions)
+    x, y = cells[..., 0], cells[..., 1]
+    if features == "onehot":
+        index = np.stack([x, grid + y, 2 * grid + actions], axis=-1)
+        return index, np.ones(index.shape)
+    index = np.broadcast_to(np.arange(3), actions.shape + (3,))
+    return index, np.stack([x, y, actions], axis=-1).astype(np.float64)
+
+
+def encode_features(states: np.ndarray, actions: np.ndarray, grid: int, features: str,
+                    n_actions: int = 9) -> np.ndarray:
+    """``(n, F)`` float64 dense feature vectors; ``states`` ``(n, 2)`` cells, ``actions`` ``(n,)``."""
+    index, value = encode_sparse(states, actions, grid, features)
+    dense = np.zeros((len(actions), n_features(grid, n_actions, features)))
+    np.put_along_axis(dense, index, value, axis=1)
+    return dense
+
+
+def episode_label(episode_return, r_max, r_min, episode: int, episodes: int):
+    """The class for the current trajectory's pairs (Section III-A), elementwise.
+
+    rise if R_e > R_max; else fall if R_e <= R_max - (e/E)·(R_max - R_min); else stagnate.
+    ``episode`` e counts from 1; ``episodes`` E is the run's length.
+    """
+    episode_return = np.asarray(episode_return, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        threshold = r_max - (episode / episodes) * (r_max - r_min)
+    return np.where(episode_return > r_max, RISE,
+                    np.where(episode_return <= threshold, FALL, STAGNATE))
+
+
+#: The sign of the learning curve's slope for each class: fall -1, stagnate 0, rise +1.
+SLOPE_SIGN = np.array([-1.0, 0.0, 1.0])
+
+
+def filtered_feedback(delta: np.ndarray, pred: np.ndarray, confidence: np.ndarray,
+                      add_scale=0.5) -> np.ndarray:
+    """The Δ passed to Policy Shaping, elementwise: KEEP Δ, INVERT -Δ, ADD ±add_scale·p, DISCARD 0.
+
+    ``pred``: predicted class index; ``confidence``: its probability probs[pred].
+    KEEP and INVERT both return sign(pred)·|Δ| (Δ agrees with the prediction or is
+    turned to agree), ADD returns sign(pred)·add_scale·probs[pred], stagnate gives 0.
+    """
+    delta = np.asarray(delta)
+    value = np.where(delta != 0, np.abs(delta), add_scale * confidence)
+    value *= SLOPE_SIGN[pred]
+    return value
+
+
+def clear_filter(delta: np.ndarray, probs: np.ndarray,
+                 add_scale=0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Filter feedback sums Δ by the classifier's prediction (Section III-A), elementwise.
+
+    ``delta``: ``(...,)`` Δ_{s,a}; ``probs``: ``(..., 3)`` predict_proba for the same pairs.
+    Returns ``(decision, value)``: decision codes (:data:`DECISIONS`) and the Δ passed to
+    Policy Shaping (:func:`filtered_feedback`).
+    """
+    delta = np.asarray(delta, dtype=np.float64)
+    probs = np.asarray(probs, dtype=np.float64)
+    pred = np.argmax(probs, axis=-1)
+    confidence = np.take_along_axis(probs, pred[..., None], axis=-1)[..., 0]
+    slope = SLOPE_SIGN[pred]
+    decision = np.where(slope == 0, DISCARD,
+                        np.where(delta == 0, ADD, np.where(np.sign(delta) == slope, KEEP, INVERT)))
+    return decision, filtered_feedback(delta, pred, confidence, add_scale)
+
+
+def log_likelihood_tables(model, grid: int, n_actions: int,
+                          features: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split each model's joint log likelihood over CLEAR's features into three tables.
+
+    ``model``: a :class:`pipeline.nb.BatchedMultinomialNB` over ``features``. Returns
+    ``(by_x (R, N, K), by_y (R, N, K), by_action (R, A, K))`` with
+    ``jll(x, y, a) = by_x[x] + by_y[y] + by_action[a]`` (the class log prior is in
+    ``by_x``), so a step needs three gathers instead of a product with F features.
+    An untrained model's prior (NaN) is taken as 0; its rows mean nothing.
+    """
+    log_prob = model.feature_log_prob_
+    prior = np.nan_to_num(model.class_log_prior_, nan=0.0)[:, None, :]
+    if features == "onehot":
+        by_x = log_prob[:, :, :grid].transpose(0, 2, 1) + prior
+        by_y = log_prob[:, :, grid:2 * grid].transpose(0, 2, 1)
+        by_action = log_prob[:, :, 2 * grid:2 * grid + n_actions].transpose(0, 2, 1)
+    else:
+        by_x = np.arange(grid)[None, :, None] * log_prob[:, None, :, 0] + prior
+        by_y = np.arange(grid)[None, :, None] * log_prob[:, None, :, 1]
+        by_action = np.arange(n_actions)[None, :, None] * log_prob[:, None, :, 2]
+    return tuple(np.ascontiguousarray(t) for t in (by_x, by_y, by_action))
+
+
+def prediction_from_jll(jll: np.ndarray, axis: int = -1) -> tuple[np.ndarray, np.ndarray]:
+    """``(pred_s, probs[pred_s])`` from joint log likelihoods with classes along ``axis``.
+
+    pred_s is the most probable class, ties to the lowest index (as numpy's argmax); its
+    probability is ``1 / Σ_k exp(jll_k - jll_pred)``, predict_proba's value (a class
+    at -inf, i.e. never seen, contributes 0).
+    """
+    by_class = np.moveaxis(np.asarray(jll), axis, 0)
+    top = by_class.max(axis=0)
+    pred = np.where(by_class[-2] == top, by_class.shape[0] - 2, by_class.shape[0] - 1)
+    for k in range(by_class.shape[0] - 3, -1, -1):
+        pred = np.where(by_class[k] == top, k, pred)
+    return pred, 1.0 / np.exp(by_class - top).sum(axis=0)

@@ -1,0 +1,92 @@
+"""The batched engine and the plain reference give the same learning curves from the same random numbers."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
+from pipeline.engine import AgentSpec, run_batch
+from pipeline.reference import run_reference
+from pipeline.task import ReachTask
+
+RUNS, EPISODES, SEED = 3, 30, 12
+
+CLEAR_AGENTS = [AgentSpec("clear", clear=CLEARConfig(**dict(zip(CLEAR_OPTIONS, values))))
+                for values in itertools.product(*CLEAR_OPTIONS.values())]
+AGENTS = [AgentSpec("q"), AgentSpec("ps", C=0.0), AgentSpec("ps", C=0.5), AgentSpec("ps", C=1.0),
+          AgentSpec("ps", C=0.25), AgentSpec("ps", C=0.9)] + CLEAR_AGENTS
+
+
+def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8):
+    batch = run_batch(task, agents, runs, episodes, SEED, feedback_rate=feedback_rate)
+    for i, agent in enumerate(agents):
+        for run in range(runs):
+            reference = run_reference(task, agent, episodes, SEED, run, feedback_rate=feedback_rate)
+            np.testing.assert_allclose(batch.returns[i, run], reference.returns, atol=1e-9, rtol=0,
+                                       err_msg=f"{agent} run {run}")
+            assert batch.feedback_given[i, run] == reference.feedback_given
+            assert batch.feedback_agreeing[i, run] == reference.feedback_agreeing
+            if agent.kind == "clear" and reference.classifier is not None:
+                np.testing.assert_array_equal(batch.classifiers[i].class_count_[run],
+                                              reference.classifier.class_count_)
+                np.testing.assert_array_equal(batch.classifiers[i].feature_count_[run],
+                                              reference.classifier.feature_count_)
+    return batch
+
+
+@pytest.mark.parametrize("distractor", [(0, 0), (4, 3), (4, 4)])
+def test_q_policy_shaping_and_clear_match_the_reference(distractor):
+    batch = assert_same(ReachTask(grid=5, distractor=distractor), AGENTS[:6] + [
+        CLEAR_AGENTS[0], AgentSpec("clear", clear=CLEARConfig(features="raw"))])
+    assert np.all(np.isfinite(batch.returns))
+
+
+def test_every_clear_option_matches_the_reference():
+    assert_same(ReachTask(grid=5, distractor=(0, 4)), CLEAR_AGENTS, runs=2, episodes=25)
+
+
+def test_curves_differ_between_algorithms():
+    # Guards the test above against comparing something trivially constant.
+    batch = run_batch(ReachTask(grid=5), AGENTS[:2] + CLEAR_AGENTS[:1], RUNS, EPISODES, SEED)
+    assert len({batch.returns[i].tobytes() for i in range(3)}) == 3
+
+
+def test_variants_match_the_reference():
+    agents = [AgentSpec("q"), AgentSpec("ps", C=0.75), CLEAR_AGENTS[0], CLEAR_AGENTS[-1]]
+    assert_same(ReachTask(grid=5, end_at_goal=True, distractor=(0, 4)), agents)
+    assert_same(ReachTask(grid=4, start=(0, 2), goal=(2, 1), distractor=(2, 3), steps=7), agents)
+    assert_same(ReachTask(grid=5, actions=(0, 1, 3, 5, 7)), agents, feedback_rate=0.3)
+
+
+def test_chunked_runs_equal_one_call():
+    task, agents = ReachTask(grid=5), [AgentSpec("q"), AgentSpec("ps", C=0.9), CLEAR_AGENTS[0]]
+    whole = run_batch(task, agents, 3, 10, SEED)
+    head = run_batch(task, agents, 2, 10, SEED)
+    tail = run_batch(task, agents, 1, 10, SEED, first_run=2)
+    np.testing.assert_array_equal(whole.returns, np.concatenate([head.returns, tail.returns], axis=1))
+    alone = run_batch(task, agents[2:], 3, 10, SEED)
+    np.testing.assert_array_equal(alone.returns[0], whole.returns[2])
+    np.testing.assert_array_equal(alone.classifiers[0].feature_count_, whole.classifiers[2].feature_count_)
+
+
+def test_seed_determines_the_result():
+    task = ReachTask(grid=5)
+    a, b = (run_batch(task, AGENTS[:3], 2, 10, 1) for _ in range(2))
+    np.testing.assert_array_equal(a.returns, b.returns)
+    assert not np.array_equal(a.returns, run_batch(task, AGENTS[:3], 2, 10, 2).returns)
+
+
+def test_fallback_when_feedback_rules_out_every_action():
+    # With only "stay" and "N", both are optimal in the top row (N bumps the edge), so
+    # C = 0 gives Pr_c = 0 to both there and the policy falls back to Boltzmann.
+    task = ReachTask(grid=4, actions=(0, 1), distractor=(0, 3))
+    batch = assert_same(task, [AgentSpec("ps", C=0.0), AgentSpec("ps", C=1.0)], runs=2, episodes=20)
+    assert np.all(np.isfinite(batch.returns))
+
+
+def test_extreme_trust_tiny_grids_and_constant_feedback():
+    agents = [AgentSpec("ps", C=1.0), AgentSpec("clear", clear=CLEARConfig(C=1.0)),
+              AgentSpec("clear", clear=CLEARConfig(C=0.0, before_training="keep"))]
+    for task in (ReachTask(grid=2), ReachTask(grid=3, distractor=(2, 2)), ReachTask(grid=3, start=(2, 2))):
+        assert_same(task, agents, runs=2, episodes=15, feedback_rate=1.0)
