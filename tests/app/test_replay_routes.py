@@ -7,16 +7,13 @@ import shutil
 import pytest
 from fastapi.testclient import TestClient
 
-from app.api.routes import replay as replay_routes
 from tests.app.test_replay_cli import classifiers_dir  # noqa: F401 - the module-scoped pretrained fixture
 from tests.app.utils.participants import admin_headers, label_all, start_participant
 
 
 @pytest.fixture
 def replay_client(app):
-    """The app with the replay router (included here until app/main.py includes it)."""
-    if not any(getattr(r, "path", "").startswith("/admin/replay") for r in app.routes):
-        app.include_router(replay_routes.router)
+    """The real app (app/main.py includes the replay router)."""
     with TestClient(app) as c:
         yield c
 

@@ -1,0 +1,40 @@
+"""Admin downloads: labels.csv, labels.jsonl (one row per label) and participants.csv."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import Response
+
+from app.api.deps import SettingsDep, require_admin
+from app.core.db import SessionDep
+from app.export import (
+    LABEL_FIELDS, export_label_rows, export_participant_rows, participant_fields, rows_to_csv, rows_to_jsonl,
+)
+
+router = APIRouter(prefix="/admin/export", tags=["export"], dependencies=[Depends(require_admin)])
+
+
+def _download(body: str, filename: str, media_type: str) -> Response:
+    return Response(body, media_type=media_type,
+                    headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+
+
+@router.get("/labels.csv")
+def labels_csv(db: SessionDep, settings: SettingsDep, include_debug: bool = False, raw_ids: bool = False):
+    rows = export_label_rows(db, include_debug=include_debug, raw_ids=raw_ids,
+                             abandon_minutes=settings.ABANDON_MINUTES)
+    return _download(rows_to_csv(rows, LABEL_FIELDS), "labels.csv", "text/csv; charset=utf-8")
+
+
+@router.get("/labels.jsonl")
+def labels_jsonl(db: SessionDep, settings: SettingsDep, include_debug: bool = False, raw_ids: bool = False):
+    rows = export_label_rows(db, include_debug=include_debug, raw_ids=raw_ids,
+                             abandon_minutes=settings.ABANDON_MINUTES)
+    return _download(rows_to_jsonl(rows), "labels.jsonl", "application/x-ndjson")
+
+
+@router.get("/participants.csv")
+def participants_csv(db: SessionDep, settings: SettingsDep, include_debug: bool = False, raw_ids: bool = False):
+    rows = export_participant_rows(db, include_debug=include_debug, raw_ids=raw_ids,
+                                   abandon_minutes=settings.ABANDON_MINUTES)
+    return _download(rows_to_csv(rows, participant_fields(raw_ids)), "participants.csv", "text/csv; charset=utf-8")

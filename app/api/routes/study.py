@@ -1,0 +1,72 @@
+"""The public study description and the participant pages."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
+
+from app.api.deps import RunningStudyDep, templates
+from app.services.participants import PREVIEW_ASSIGNMENT
+
+router = APIRouter(tags=["study"])
+
+Param = Annotated[str | None, Query(max_length=256)]
+
+
+@router.get("/api/study")
+async def read_study(rs: RunningStudyDep) -> Response:
+    """What the page needs to show the clips: contract B's public study (serialised once at start-up)."""
+    return Response(rs.public_json, media_type="application/json")
+
+
+@router.get("/", include_in_schema=False)
+def root(request: Request) -> RedirectResponse:
+    query = request.url.query
+    return RedirectResponse(url="/study" + (f"?{query}" if query else ""), status_code=307)
+
+
+@router.get("/study", response_class=HTMLResponse)
+def study_page(
+    request: Request,
+    rs: RunningStudyDep,
+    assignmentId: Param = None,  # noqa: N803 - MTurk's parameter names
+    hitId: Param = None,  # noqa: N803
+    workerId: Param = None,  # noqa: N803
+    turkSubmitTo: Param = None,  # noqa: N803
+    PROLIFIC_PID: Param = None,  # noqa: N803 - Prolific's parameter names
+    STUDY_ID: Param = None,  # noqa: N803
+    SESSION_ID: Param = None,  # noqa: N803
+    pid: Param = None,
+    link: Param = None,
+):
+    """The entry page: MTurk preview (writes nothing), or the study itself for any platform."""
+    study = rs.study
+    if assignmentId == PREVIEW_ASSIGNMENT:
+        rs.preview_views += 1
+        return templates.TemplateResponse(
+            request=request, name="preview.html",
+            context={"study": study, "public": rs.public, "instructions": study.instructions_text()},
+        )
+    if assignmentId:
+        platform = "mturk"
+    elif PROLIFIC_PID:
+        platform = "prolific"
+    elif pid or link:
+        platform = "link"
+    else:
+        platform = "debug"
+    ids = {"assignment_id": assignmentId, "hit_id": hitId, "worker_id": workerId, "turk_submit_to": turkSubmitTo,
+           "prolific_pid": PROLIFIC_PID, "study_id": STUDY_ID, "session_id": SESSION_ID, "pid": pid}
+    config = {
+        "platform": platform,
+        "ids": {k: v for k, v in ids.items() if v},
+        "study": rs.public,
+        "n_actions": rs.n_actions,
+    }
+    return templates.TemplateResponse(
+        request=request, name="study.html",
+        context={"study": study, "config": config, "instructions": study.instructions_text(),
+                 "platform": platform},
+    )

@@ -1,0 +1,120 @@
+"""``clear-study simulate``: the paper's simulation sweep (Table I, Fig. 4)."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "Run the paper's simulation sweep (Section IV-A) and write Table I, Fig. 4 plots, curves and statistics."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--runs", type=int, default=100, help="runs per placement × algorithm (default 100)")
+    parser.add_argument("--episodes", type=int, default=750, help="episodes per run (default 750)")
+    parser.add_argument("--grid", type=int, default=15, help="N of the N×N grid (default 15)")
+    parser.add_argument(
+        "--placements",
+        default="all",
+        help="distractor cells: 'all' (the paper's six) or x,y pairs separated by ';' or spaces, "
+        "coordinates as integers or N-k, e.g. '0,0;N-1,0' (default all)",
+    )
+    parser.add_argument(
+        "--algorithms",
+        default="q,clear,ps-0.1,ps-0.25,ps-0.75,ps-0.9,ps-pstar",
+        help="comma list of q, clear, ps-<C> (C in [0, 1]) and ps-pstar (default: the paper's seven)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="root seed; the same seed gives identical files (default 0)")
+    parser.add_argument("--out", default="results/simulate", help="output directory (default results/simulate)")
+    parser.add_argument("--jobs", type=int, default=1, help="parallel worker processes (default 1); results do not depend on it")
+    parser.add_argument(
+        "--backend",
+        default="loky",
+        choices=("loky", "dask", "ray"),
+        help="joblib backend: loky (local processes, default); dask (DASK_SCHEDULER_ADDRESS or the current "
+        "client); ray (RAY_ADDRESS or 'auto')",
+    )
+    add_clear_options(parser)
+
+
+def add_clear_options(parser: argparse.ArgumentParser) -> None:
+    """--feedback-rate, --end-at-goal and one --clear-<option> per CLEAR interpretation option."""
+    from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
+
+    parser.add_argument("--feedback-rate", type=float, default=0.8, help="probability of feedback per action (default 0.8)")
+    parser.add_argument(
+        "--end-at-goal", action="store_true", help="sensitivity option: end an episode at the true goal (paper: it does not)"
+    )
+    defaults = CLEARConfig()
+    for name, choices in CLEAR_OPTIONS.items():
+        parser.add_argument(
+            f"--clear-{name.replace('_', '-')}",
+            dest=f"clear_{name}",
+            default=getattr(defaults, name),
+            choices=choices,
+            help=f"CLEAR interpretation option {name} (default {getattr(defaults, name)}; see pipeline.clear.CLEARConfig)",
+        )
+
+
+def clear_config_from(args: argparse.Namespace):
+    """The CLEARConfig chosen by the --clear-* options."""
+    from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
+
+    return CLEARConfig(**{name: getattr(args, f"clear_{name}") for name in CLEAR_OPTIONS})
+
+
+def sweep_config_from(args: argparse.Namespace):
+    """Validate the arguments (ValueError with one line) and build the SweepConfig."""
+    from pipeline.experiment import SweepConfig, check_parallel, parse_algorithms, parse_placements
+
+    check_parallel(args.jobs, args.backend)
+    if args.grid < 2:  # placements are parsed against the grid before SweepConfig checks the rest
+        raise ValueError(f"--grid must be at least 2, got {args.grid}")
+    clear = clear_config_from(args)
+    algorithms = parse_algorithms(args.algorithms, clear)
+    placements = parse_placements(args.placements, args.grid)
+    return SweepConfig(
+        grid=args.grid,
+        runs=args.runs,
+        episodes=args.episodes,
+        placements=placements,
+        algorithms=tuple(a.name for a in algorithms),
+        seed=args.seed,
+        feedback_rate=args.feedback_rate,
+        end_at_goal=args.end_at_goal,
+        clear=clear,
+    )
+
+
+def progress_bar(description: str):
+    """A tqdm bar on stderr counting agent-episodes; returns (on_total, progress, close)."""
+    import sys
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=0, desc=description, unit="ep", unit_scale=True, file=sys.stderr, mininterval=0.5)
+
+    def on_total(n: int) -> None:
+        bar.total = n
+        bar.refresh()
+
+    return on_total, bar.update, bar.close
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+    from pathlib import Path
+
+    from pipeline.experiment import check_writable, run_sweep, write_outputs
+    from pipeline.tables import table1_markdown, table1_rows
+
+    config = sweep_config_from(args)
+    out = Path(args.out)
+    check_writable(out)  # before any compute
+    on_total, progress, close = progress_bar("simulate")
+    try:
+        result = run_sweep(config, jobs=args.jobs, backend=args.backend, progress=progress, on_total=on_total)
+    finally:
+        close()
+    summary = write_outputs(result, out)
+    sys.stdout.write(table1_markdown(table1_rows(summary["results"], config.grid)))
+    print(f"wrote {out}/summary.json, table1.md, table1.csv, curves.npz and {len(config.placements)} fig4 PNGs")
+    return 0

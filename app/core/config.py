@@ -1,0 +1,84 @@
+"""Server settings, read from the environment (pydantic-settings, no prefix).
+
+Paths default to a ``data/`` directory under the working directory; ``DATA_DIR``
+moves the database and media together, ``DATABASE_URL`` and ``MEDIA_DIR`` move
+them separately. Outside development the admin token must be set and not a
+default value, so a study never goes public with a guessable password.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, ValidationError, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+#: Secrets that must never protect a public server.
+DEFAULT_SECRETS = frozenset({"", "changethis", "changeme", "admin", "secret", "password"})
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="", extra="ignore", case_sensitive=False, env_ignore_empty=True)
+
+    ENVIRONMENT: Literal["development", "production"] = "development"
+    DATA_DIR: Path = Field(default=Path("data"), description="database and media live here by default")
+    DATABASE_URL: str | None = Field(default=None, description="default sqlite:///DATA_DIR/clear_study.sqlite")
+    MEDIA_DIR: Path | None = Field(default=None, description="rendered videos; default DATA_DIR/media")
+    STUDY_FILE: Path | None = Field(default=None, description="study TOML; default the paper's study")
+    ADMIN_TOKEN: str | None = Field(default=None, description="Bearer token of the admin pages")
+    PSEUDONYM_SECRET: str | None = Field(
+        default=None,
+        description="HMAC key of participant pseudonyms; default a random key kept in DATA_DIR/pseudonym.key",
+    )
+    ONE_SESSION_PER_WORKER: bool | None = Field(
+        default=None, description="overrides the study's platforms.one_session_per_worker"
+    )
+    SQLITE_SYNCHRONOUS: Literal["NORMAL", "FULL"] = Field(
+        default="NORMAL",
+        description="NORMAL survives a killed server process; FULL also survives power loss (slower)",
+    )
+    ABANDON_MINUTES: int = Field(default=30, ge=1, description="started and idle this long = abandoned")
+    WORKER_THREADS: int = Field(default=4, ge=1, le=64, description="threads for sync database work")
+    MAX_BODY_BYTES: int = Field(default=16 * 1024, ge=256, description="larger request bodies get 413")
+    VIDEO_WIDTH: int = Field(default=640, ge=64, le=3840)
+    VIDEO_HEIGHT: int = Field(default=480, ge=48, le=2160)
+    VIDEO_FPS: int = Field(default=30, ge=5, le=120)
+
+    @model_validator(mode="after")
+    def _refuse_default_secrets(self) -> "Settings":
+        if self.ENVIRONMENT != "development":
+            if self.ADMIN_TOKEN is None or self.ADMIN_TOKEN.strip().lower() in DEFAULT_SECRETS:
+                raise ValueError("ADMIN_TOKEN must be set to a non-default secret when ENVIRONMENT=production")
+            if len(self.ADMIN_TOKEN) < 16:
+                raise ValueError("ADMIN_TOKEN must be at least 16 characters when ENVIRONMENT=production")
+            if self.PSEUDONYM_SECRET is not None and self.PSEUDONYM_SECRET.strip().lower() in DEFAULT_SECRETS:
+                raise ValueError("PSEUDONYM_SECRET must not be a default value when ENVIRONMENT=production")
+        return self
+
+    @property
+    def database_url(self) -> str:
+        if self.DATABASE_URL:
+            return self.DATABASE_URL
+        return f"sqlite:///{(self.DATA_DIR / 'clear_study.sqlite').resolve()}"
+
+    @property
+    def media_dir(self) -> Path:
+        return self.MEDIA_DIR if self.MEDIA_DIR is not None else self.DATA_DIR / "media"
+
+
+def load_settings(**overrides) -> Settings:
+    """Settings from the environment (plus ``overrides``), with a one-line ValueError on bad values."""
+    try:
+        return Settings(**overrides)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        msg = first["msg"].removeprefix("Value error, ")
+        raise ValueError(f"settings: {where + ': ' if where else ''}{msg}") from None
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return load_settings()

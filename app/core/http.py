@@ -1,0 +1,125 @@
+"""ASGI middleware: bounded request bodies and security headers.
+
+Written as plain ASGI (not BaseHTTPMiddleware) because it sits on the label path.
+"""
+
+from __future__ import annotations
+
+import json
+from urllib.parse import parse_qs, urlsplit
+
+from starlette.exceptions import HTTPException
+
+#: Crowd platforms whose pages may frame the participant pages (MTurk's ExternalQuestion iframe).
+PARTICIPANT_FRAME_ANCESTORS = (
+    "'self' https://www.mturk.com https://workersandbox.mturk.com https://worker.mturk.com "
+    "https://*.mturk.com https://*.amazon.com https://app.prolific.com https://*.prolific.com"
+)
+PARTICIPANT_PATHS = ("/study", "/static/", "/media/")
+NO_FRAMES = "'none'"
+
+
+class BodyTooLarge(HTTPException):
+    """Raised from ``receive``: FastAPI re-raises HTTPExceptions from body parsing unchanged."""
+
+    def __init__(self, max_bytes: int) -> None:
+        super().__init__(status_code=413, detail=f"request body larger than {max_bytes} bytes")
+
+
+class BodyLimitMiddleware:
+    """Reject request bodies over ``max_bytes`` with 413, by Content-Length or by counting."""
+
+    def __init__(self, app, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for name, value in scope["headers"]:
+            if name == b"content-length":
+                if not value.isdigit() or int(value) > self.max_bytes:
+                    return await _send_json(send, 413, f"request body larger than {self.max_bytes} bytes")
+        received = 0
+        started = False
+
+        async def counting_receive():
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_bytes:
+                    raise BodyTooLarge(self.max_bytes)
+            return message
+
+        async def tracking_send(message):
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, counting_receive, tracking_send)
+        except BodyTooLarge:
+            if not started:
+                await _send_json(send, 413, f"request body larger than {self.max_bytes} bytes")
+
+
+class SecurityHeadersMiddleware:
+    """CSP, nosniff, no referrer (MTurk IDs are in URLs) and frame rules per kind of page.
+
+    Participant pages may be framed by the crowd platforms; everything else by nobody.
+    A participant page's form may post to the ``turkSubmitTo`` origin of its own URL.
+    """
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        path = scope["path"]
+        participant = path == "/" or path.startswith(PARTICIPANT_PATHS)
+        form_action = "'self'" + _submit_origin(scope)
+        csp = (
+            "default-src 'self'; img-src 'self' data:; media-src 'self'; script-src 'self'; style-src 'self'; "
+            f"object-src 'none'; base-uri 'none'; form-action {form_action}; "
+            f"frame-ancestors {PARTICIPANT_FRAME_ANCESTORS if participant else NO_FRAMES}"
+        )
+        extra = [
+            (b"content-security-policy", csp.encode()),
+            (b"x-content-type-options", b"nosniff"),
+            (b"referrer-policy", b"no-referrer"),
+        ]
+        if not participant:
+            extra.append((b"x-frame-options", b"DENY"))
+        if path.startswith(("/api/", "/admin")):
+            extra.append((b"cache-control", b"no-store"))
+
+        async def send_with_headers(message):
+            if message["type"] == "http.response.start":
+                message["headers"] = list(message.get("headers", [])) + extra
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
+def _submit_origin(scope) -> str:
+    """' https://host' for the turkSubmitTo query parameter of a study page, else ''."""
+    if scope["path"] != "/study":
+        return ""
+    values = parse_qs(scope.get("query_string", b"").decode("latin-1")).get("turkSubmitTo")
+    if not values:
+        return ""
+    parts = urlsplit(values[0])
+    if parts.scheme not in ("http", "https") or not parts.netloc or any(c in parts.netloc for c in " ;,'\""):
+        return ""
+    return f" {parts.scheme}://{parts.netloc}"
+
+
+async def _send_json(send, status: int, detail: str) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": body})

@@ -1,0 +1,66 @@
+"""Secrets: session tokens, pseudonyms, completion codes and the admin token check."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+import secrets
+import tempfile
+from pathlib import Path
+
+PSEUDONYM_KEY_FILE = "pseudonym.key"
+
+
+def new_session_token() -> str:
+    return secrets.token_urlsafe(32)
+
+
+def token_hash(token: str) -> str:
+    """SHA-256 hex of a session token: what the database stores and looks up."""
+    return hashlib.sha256(token.encode("utf-8", "surrogatepass")).hexdigest()
+
+
+def pseudonym(secret: bytes, identity: str) -> str:
+    """HMAC-SHA256 of a platform identity (e.g. "mturk:A1B2C3"), 32 hex digits.
+
+    Without the secret a pseudonym cannot be linked back to a platform ID, and the
+    same identity always gets the same pseudonym, which makes resuming possible.
+    """
+    return hmac.new(secret, identity.encode("utf-8", "surrogatepass"), hashlib.sha256).hexdigest()[:32]
+
+
+def completion_code(secret: bytes, pseudonym_: str) -> str:
+    """A participant's own completion code (MTurk and plain links): 10 characters, A-Z2-9."""
+    digest = hmac.new(secret, f"completion:{pseudonym_}".encode(), hashlib.sha256).digest()
+    alphabet = "ABCDEFGHJKLMNPQRSTUVWXYZ23456789"  # no 0/O/1/I: codes are typed by hand
+    number = int.from_bytes(digest[:8], "big")
+    return "".join(alphabet[(number >> (5 * i)) & 31] for i in range(10))
+
+
+def admin_token_matches(given: str | None, expected: str | None) -> bool:
+    """Constant-time comparison; no token configured means nobody is admin."""
+    if not given or not expected:
+        return False
+    return hmac.compare_digest(given.encode("utf-8", "surrogatepass"), expected.encode("utf-8", "surrogatepass"))
+
+
+def resolve_pseudonym_secret(configured: str | None, data_dir: Path) -> bytes:
+    """The configured secret, else a random key created once in ``data_dir`` (mode 0600)."""
+    if configured:
+        return configured.encode()
+    path = data_dir / PSEUDONYM_KEY_FILE
+    if not path.exists():
+        # Several worker processes may start at once: write a private temp file, then
+        # link it into place (atomic, fails if another process won) and read the winner.
+        data_dir.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=data_dir, prefix=".pseudonym-")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(secrets.token_hex(32))
+            os.link(tmp, path)
+        except FileExistsError:
+            pass
+        finally:
+            os.unlink(tmp)
+    return path.read_text().strip().encode()

@@ -1,0 +1,101 @@
+"""The FastAPI application: settings, database, study and media, routers, static files.
+
+``create_app()`` builds it (``uvicorn --factory app.main:create_app`` works too);
+``clear-study serve`` renders missing videos first and then runs it.
+"""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+import anyio
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from app.api.routes import admin, export, labels, replay, sessions
+from app.api.routes import study as study_routes
+from app.core.config import Settings, get_settings
+from app.core.db import ensure_sqlite_directory, make_engine, session_factory, upgrade_to_head
+from app.core.http import BodyLimitMiddleware, SecurityHeadersMiddleware
+from app.core.security import resolve_pseudonym_secret
+from app.media import StudyMedia, find_rendered
+from app.services.study import RunningStudy, record_study
+from pipeline.study import StudyDefinition, load_study
+
+STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
+
+
+def create_app(settings: Settings | None = None, *, study: StudyDefinition | None = None,
+               media: StudyMedia | None = None) -> FastAPI:
+    """The app for ``settings`` (default: the environment). Migrates the database to head.
+
+    ``media`` defaults to the rendered directory of ``study`` under MEDIA_DIR;
+    raises ValueError when there is none (run ``clear-study render``).
+    """
+    settings = settings or get_settings()
+    study = study or load_study(settings.STUDY_FILE)
+    media = media or find_rendered(study, settings.media_dir)
+    if media is None:
+        raise ValueError(f"no rendered videos for study {study.id!r} under {settings.media_dir}; "
+                         "run `clear-study render` or start `clear-study serve` without --no-render")
+    url = settings.database_url
+    ensure_sqlite_directory(url)
+    upgrade_to_head(url)
+    engine = make_engine(url, sqlite_synchronous=settings.SQLITE_SYNCHRONOUS)
+    sessionmaker = session_factory(engine)
+    with sessionmaker() as db:
+        record_study(db, study)
+    one_session = (settings.ONE_SESSION_PER_WORKER if settings.ONE_SESSION_PER_WORKER is not None
+                   else study.platforms.one_session_per_worker)
+    running = RunningStudy(
+        study=study, media=media,
+        pseudonym_secret=resolve_pseudonym_secret(settings.PSEUDONYM_SECRET, settings.DATA_DIR),
+        one_session_per_worker=one_session,
+    )
+
+    app = FastAPI(title="CLEAR Study", version="0.1.0", docs_url=None, redoc_url=None,
+                  lifespan=_limit_worker_threads(settings.WORKER_THREADS))
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessionmaker = sessionmaker
+    app.state.running_study = running
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.MAX_BODY_BYTES)
+    app.add_middleware(SecurityHeadersMiddleware)
+    for module in (study_routes, sessions, labels, admin, export, replay):
+        app.include_router(module.router)
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    app.mount("/media", StaticFiles(directory=media.directory), name="media")
+    return app
+
+
+def _limit_worker_threads(n_threads: int):
+    """Run at most ``n_threads`` sync endpoints/dependencies at once (anyio's default is 40).
+
+    With dozens of threads runnable, the one holding the SQLite writer lock waits
+    for the GIL behind all the others and throughput collapsed (bench/server.py:
+    ~130 labels/s at 50 concurrent participants with 40 threads).
+    """
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        anyio.to_thread.current_default_thread_limiter().total_tokens = n_threads
+        yield
+
+    return lifespan
+
+
+async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 with a one-line ``detail`` naming the first bad field (malformed JSON included)."""
+    parts = []
+    for error in exc.errors()[:3]:
+        if error.get("type") == "json_invalid":
+            reason = (error.get("ctx") or {}).get("error") or error.get("msg", "invalid JSON")
+            parts.append(f"malformed JSON body: {reason}")
+            continue
+        where = ".".join(str(x) for x in error.get("loc", ()) if x != "body") or "body"
+        parts.append(f"{where}: {error.get('msg', 'invalid')}".replace("Value error, ", ""))
+    return JSONResponse(status_code=422, content={"detail": "; ".join(parts) or "invalid request"})

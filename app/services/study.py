@@ -1,0 +1,111 @@
+"""The study a server process runs: the definition, its videos, its secrets, derived tables."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.media import StudyMedia, check_manifest
+from app.models import StudyMeta
+from pipeline.study import LabelledAction, StudyDefinition
+
+
+def balanced_latin_square(n: int) -> list[list[int]]:
+    """Williams' balanced Latin square over ``n`` items (rows = orders).
+
+    Every item appears once in every position, and every item directly follows
+    every other item equally often, so order and carry-over effects are balanced.
+    Even ``n`` needs n rows; odd ``n`` needs 2n (the square and its mirror image).
+    """
+    first, low, high = [0], 1, n - 1
+    for j in range(1, n):
+        if j % 2:
+            first.append(low)
+            low += 1
+        else:
+            first.append(high)
+            high -= 1
+    rows = [[(item + r) % n for item in first] for r in range(n)]
+    if n % 2:
+        rows += [row[::-1] for row in rows]
+    return rows
+
+
+@dataclass
+class RunningStudy:
+    """Everything a request needs to know about the study, built once at start-up."""
+
+    study: StudyDefinition
+    media: StudyMedia
+    pseudonym_secret: bytes
+    one_session_per_worker: bool
+    digest: str = field(init=False)
+    actions: dict[tuple[int, int], LabelledAction] = field(init=False)
+    clip_orders: list[list[int]] = field(init=False)
+    public: dict = field(init=False)
+    public_json: bytes = field(init=False)
+    #: preview views since start-up; kept in memory because a preview writes nothing
+    preview_views: int = 0
+
+    def __post_init__(self) -> None:
+        check_manifest(self.study, self.media.manifest)
+        self.digest = self.study.digest()
+        self.actions = {(a.clip, a.step): a for a in self.study.labelled_actions()}
+        self.clip_orders = balanced_latin_square(len(self.study.paths))
+        self.public = self._public_description()
+        self.public_json = json.dumps(self.public, separators=(",", ":")).encode()
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.actions)
+
+    def steps_of(self, clip: int) -> int:
+        return len(self.study.paths[clip].cells) - 1
+
+    def order_for(self, arrival: int) -> list[int]:
+        """Clip order of the ``arrival``-th participant (1-based), cycling through the Latin square."""
+        return list(self.clip_orders[(arrival - 1) % len(self.clip_orders)])
+
+    def next_action(self, clip_order: list[int], labelled: set[tuple[int, int]]) -> dict | None:
+        for clip in clip_order:
+            for step in range(self.steps_of(clip)):
+                if (clip, step) not in labelled:
+                    return {"clip": clip, "step": step}
+        return None
+
+    def _public_description(self) -> dict:
+        clips_by_index = {c["index"]: c for c in self.media.manifest["clips"]}
+        clips = []
+        for index, path in enumerate(self.study.paths):
+            clip = clips_by_index[index]
+            clips.append({
+                "index": index,
+                "path": path.name,
+                "mp4": f"/media/{clip['mp4']}",
+                "webm": f"/media/{clip['webm']}",
+                "poster": f"/media/{clip['poster']}",
+                "steps": [{"step": s["step"], "start": s["start"], "end": s["end"]} for s in clip["steps"]],
+            })
+        return {
+            "id": self.study.id,
+            "title": self.study.title,
+            "grid_size": self.study.grid_size,
+            "told_object": self.study.told_object.name,
+            "allow_not_sure": self.study.allow_not_sure,
+            "clips": clips,
+        }
+
+
+def record_study(db: Session, study: StudyDefinition) -> None:
+    """Store the definition under its digest (once), so exports never need the TOML file."""
+    digest = study.digest()
+    if db.execute(select(StudyMeta.digest).where(StudyMeta.digest == digest)).first() is None:
+        db.add(StudyMeta(digest=digest, study_id=study.id, definition=study.model_dump(mode="json")))
+        try:
+            db.commit()
+        except IntegrityError:  # another worker process stored it first
+            db.rollback()
+

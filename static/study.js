@@ -1,0 +1,370 @@
+// The participant page: consent, instructions, then one answer per action of each clip.
+//
+// Every answer is PUT to the server at once and the page moves on only after the
+// server acknowledged it (the 200 is sent after the commit); network failures are
+// retried with backoff, so no answer is lost. The session token lives in
+// sessionStorage, so a reload resumes at the first unlabelled action.
+"use strict";
+
+(() => {
+  const config = JSON.parse(document.getElementById("study-config").textContent);
+  const study = config.study;
+  const clipsByIndex = new Map(study.clips.map((c) => [c.index, c]));
+  const storageKey = `clear-study:${study.id}:${config.platform}:${JSON.stringify(config.ids)}`;
+
+  const $ = (id) => document.getElementById(id);
+  const video = $("clip-video");
+  const answerButtons = Array.from(document.querySelectorAll("button.answer"));
+  const replayButton = $("replay-button");
+  const saveStatus = $("save-status");
+  const prompt = $("prompt");
+
+  const state = {
+    token: sessionStorage.getItem(storageKey),
+    order: [],
+    labels: new Map(), // "clip:step" -> label
+    current: null, // {clip, step}
+    loadedClip: null,
+    segmentEndedAt: null, // performance.now() when the current segment first finished
+    playedOnce: false,
+    saving: false,
+    generation: 0, // bumps on every segment play, so stale timers do nothing
+  };
+
+  // ------------------------------------------------------------------ helpers
+  const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+  const key = (clip, step) => `${clip}:${step}`;
+
+  class ApiError extends Error {
+    constructor(status, detail) {
+      super(detail);
+      this.status = status;
+    }
+  }
+
+  async function api(method, path, body) {
+    const headers = { Accept: "application/json" };
+    if (body !== undefined) headers["Content-Type"] = "application/json";
+    if (state.token) headers["X-Session-Token"] = state.token;
+    const response = await fetch(path, {
+      method,
+      headers,
+      body: body === undefined ? undefined : JSON.stringify(body),
+      cache: "no-store",
+      credentials: "same-origin",
+    });
+    let data = null;
+    try {
+      data = await response.json();
+    } catch (_) {
+      data = null;
+    }
+    if (!response.ok) {
+      const detail = data && typeof data.detail === "string" ? data.detail : `HTTP ${response.status}`;
+      throw new ApiError(response.status, detail);
+    }
+    return { status: response.status, data };
+  }
+
+  // Network errors, 5xx, 408 and 429 are worth retrying; other 4xx are final answers.
+  const retryable = (error) => !(error instanceof ApiError) || error.status >= 500 || [408, 429].includes(error.status);
+
+  async function withRetry(what, call) {
+    for (let attempt = 0; ; attempt += 1) {
+      try {
+        return await call();
+      } catch (error) {
+        if (!retryable(error)) throw error;
+        const wait = Math.min(8000, 500 * 2 ** attempt);
+        saveStatus.textContent = `Connection problem while ${what}; retrying in ${Math.ceil(wait / 1000)} s. Nothing is lost.`;
+        await sleep(wait);
+      }
+    }
+  }
+
+  function show(step) {
+    for (const section of document.querySelectorAll("main > section")) {
+      section.hidden = section.id !== `step-${step}`;
+    }
+  }
+
+  function fail(message, title = "Something went wrong") {
+    $("error-title").textContent = title;
+    $("error-message").textContent = message;
+    show("error");
+    $("error-title").focus();
+  }
+
+  function sessionBody() {
+    return { platform: config.platform, consent: true, ...config.ids };
+  }
+
+  function adopt(data) {
+    state.order = data.clip_order;
+    state.labels = new Map(data.labels.map((l) => [key(l.clip, l.step), l.label]));
+  }
+
+  // ------------------------------------------------------------------ flow
+  async function begin() {
+    if (state.token) {
+      try {
+        const { data } = await withRetry("loading your session", () => api("GET", "/api/session"));
+        adopt(data);
+        if (data.status !== "started") return finish();
+        if (data.labels.length > 0) return startLabelling();
+        return showInstructions();
+      } catch (error) {
+        if (!(error instanceof ApiError) || error.status !== 401) return fail(error.message);
+        state.token = null;
+        sessionStorage.removeItem(storageKey);
+      }
+    }
+    show("consent");
+    $("consent-button").focus();
+  }
+
+  async function consent() {
+    $("consent-button").disabled = true;
+    try {
+      const { data } = await withRetry("starting", () => api("POST", "/api/sessions", sessionBody()));
+      state.token = data.token;
+      sessionStorage.setItem(storageKey, data.token);
+      adopt(data);
+      if (data.status !== "started") return finish();
+      showInstructions();
+    } catch (error) {
+      if (error instanceof ApiError && error.status === 409) return fail(error.message, "You have already taken part");
+      if (error instanceof ApiError && error.status === 403) return fail(error.message, "This is a preview");
+      fail(error.message);
+    }
+  }
+
+  function showInstructions() {
+    show("instructions");
+    $("start-button").focus();
+  }
+
+  function nextUnlabelled() {
+    for (const clip of state.order) {
+      const steps = clipsByIndex.get(clip).steps;
+      for (const s of steps) {
+        if (!state.labels.has(key(clip, s.step))) return { clip, step: s.step };
+      }
+    }
+    return null;
+  }
+
+  function startLabelling() {
+    show("labelling");
+    const next = nextUnlabelled();
+    if (next === null) return finish();
+    showAction(next);
+  }
+
+  function showAction(action) {
+    state.current = action;
+    state.segmentEndedAt = null;
+    state.playedOnce = false;
+    const clip = clipsByIndex.get(action.clip);
+    const position = state.order.indexOf(action.clip);
+    const progress = $("progress");
+    progress.textContent = `Video ${position + 1} of ${state.order.length} · move ${action.step + 1} of ${clip.steps.length}`;
+    if (state.loadedClip !== action.clip) {
+      loadClip(clip);
+      progress.focus(); // a new video: move focus to its heading so screen readers announce it
+    }
+    playSegment();
+  }
+
+  function loadClip(clip) {
+    video.pause();
+    const sources = [
+      ["mp4", "video/mp4"],
+      ["webm", "video/webm"],
+    ].map(([field, type]) => {
+      const source = document.createElement("source");
+      source.src = clip[field];
+      source.type = type;
+      return source;
+    });
+    video.replaceChildren(...sources);
+    video.poster = clip.poster;
+    video.load();
+    state.loadedClip = clip.index;
+  }
+
+  function setAnswersEnabled(enabled) {
+    for (const button of answerButtons) button.disabled = !enabled;
+  }
+
+  // Play [start, end] of the current action and pause at its end. The pause is
+  // triggered by whichever comes first: requestVideoFrameCallback (frame-accurate),
+  // timeupdate, or a timer; if the video cannot play at all, a timer of the
+  // segment's length ends it so the study can still go on.
+  function playSegment() {
+    const generation = ++state.generation;
+    const segment = clipsByIndex.get(state.current.clip).steps[state.current.step];
+    setAnswersEnabled(false);
+    replayButton.disabled = true;
+    prompt.textContent = "Watch the move…";
+    const lengthMs = (segment.end - segment.start) * 1000;
+    let done = false;
+
+    const end = () => {
+      if (done || generation !== state.generation) return;
+      done = true;
+      video.pause();
+      if (video.currentTime > segment.end + 0.05) video.currentTime = segment.end;
+      segmentFinished();
+    };
+    const reachedEnd = () => video.currentTime >= segment.end - 0.02 || video.ended;
+    const onFrame = () => {
+      if (done || generation !== state.generation) return;
+      if (reachedEnd()) end();
+      else video.requestVideoFrameCallback(onFrame);
+    };
+    const onTime = () => {
+      if (reachedEnd()) end();
+    };
+
+    const start = () => {
+      if (generation !== state.generation) return;
+      video.currentTime = segment.start;
+      video.addEventListener("timeupdate", onTime);
+      video.addEventListener("ended", end, { once: true });
+      if ("requestVideoFrameCallback" in video) video.requestVideoFrameCallback(onFrame);
+      const playing = video.play();
+      if (playing !== undefined) playing.catch(() => setTimeout(end, lengthMs));
+      // When playback starts, a timer backs up the frame callbacks.
+      video.addEventListener("playing", () => setTimeout(() => { if (!done) end(); }, lengthMs + 250), { once: true });
+    };
+    const cleanup = setInterval(() => {
+      if (done || generation !== state.generation) {
+        video.removeEventListener("timeupdate", onTime);
+        clearInterval(cleanup);
+      }
+    }, 200);
+    // Last resort: a video that never loads still ends after its length plus a grace period.
+    setTimeout(end, lengthMs + 8000);
+    if (video.readyState >= 1) start();
+    else video.addEventListener("loadedmetadata", start, { once: true });
+  }
+
+  function segmentFinished() {
+    if (state.segmentEndedAt === null) state.segmentEndedAt = performance.now();
+    state.playedOnce = true;
+    if (!state.saving) {
+      setAnswersEnabled(true);
+      replayButton.disabled = false;
+      prompt.textContent = "Was this move good or bad?";
+      answerButtons[0].focus();
+    }
+  }
+
+  function replay() {
+    if (!state.playedOnce || state.saving || state.current === null) return;
+    playSegment();
+  }
+
+  async function answer(label) {
+    if (!state.playedOnce || state.saving || state.current === null) return;
+    if (answerButtons.every((b) => b.dataset.label !== label)) return;
+    const { clip, step } = state.current;
+    // Response time: from the first end of this action's segment to the answer (replays included).
+    const responseMs = Math.max(0, Math.round(performance.now() - state.segmentEndedAt));
+    state.saving = true;
+    state.generation += 1; // stop any replay that is running
+    setAnswersEnabled(false);
+    replayButton.disabled = true;
+    saveStatus.textContent = "Saving…";
+    try {
+      await withRetry("saving your answer", () =>
+        api("PUT", `/api/labels/${clip}/${step}`, { label, response_ms: responseMs }));
+    } catch (error) {
+      state.saving = false;
+      return fail(`Your answer could not be saved: ${error.message}`);
+    }
+    state.labels.set(key(clip, step), label);
+    state.saving = false;
+    saveStatus.textContent = `Saved (${state.labels.size} of ${config.n_actions}).`;
+    const next = nextUnlabelled();
+    if (next === null) return finish();
+    showAction(next);
+  }
+
+  async function finish() {
+    video.pause();
+    let data;
+    try {
+      ({ data } = await withRetry("finishing", () => api("POST", "/api/complete")));
+    } catch (error) {
+      if (error instanceof ApiError && error.status === 409) return startLabelling();
+      return fail(error.message);
+    }
+    $("completion-code").textContent = data.completion_code;
+    show("done");
+    $("done-title").focus();
+    const submit = data.submit;
+    if (submit.kind === "mturk") {
+      $("done-next").textContent = "Submitting your HIT to Mechanical Turk…";
+      await markSubmitted();
+      postToMturk(submit);
+    } else if (submit.kind === "prolific") {
+      $("done-next").textContent = "Returning you to Prolific…";
+      await markSubmitted();
+      window.location.assign(submit.redirect);
+    } else {
+      $("done-next").textContent = "Enter this code where you found the study.";
+    }
+  }
+
+  async function markSubmitted() {
+    // Best effort, a few tries: the labels are already committed, and the platform
+    // hand-off must not wait on this bookkeeping for long.
+    for (let attempt = 0; attempt < 3; attempt += 1) {
+      try {
+        await api("POST", "/api/submitted");
+        return;
+      } catch (error) {
+        if (!retryable(error)) return;
+        await sleep(500 * 2 ** attempt);
+      }
+    }
+  }
+
+  function postToMturk(submit) {
+    const form = document.createElement("form");
+    form.method = "POST";
+    form.action = submit.action;
+    for (const [name, value] of Object.entries(submit.fields)) {
+      const input = document.createElement("input");
+      input.type = "hidden";
+      input.name = name;
+      input.value = value;
+      form.append(input);
+    }
+    document.body.append(form);
+    form.submit();
+  }
+
+  // ------------------------------------------------------------------ wiring
+  $("consent-button").addEventListener("click", consent);
+  $("start-button").addEventListener("click", startLabelling);
+  for (const button of answerButtons) button.addEventListener("click", () => answer(button.dataset.label));
+  replayButton.addEventListener("click", replay);
+
+  const shortcuts = { g: "good", b: "bad", n: "not_sure" };
+  document.addEventListener("keydown", (event) => {
+    if (event.altKey || event.ctrlKey || event.metaKey || $("step-labelling").hidden) return;
+    const k = event.key.toLowerCase();
+    if (k in shortcuts) {
+      event.preventDefault();
+      answer(shortcuts[k]);
+    } else if (k === "r") {
+      event.preventDefault();
+      replay();
+    }
+  });
+
+  begin();
+})();

@@ -1,0 +1,76 @@
+"""Label and participant exports: contract fields, debug exclusion, hashed or raw IDs."""
+
+import csv
+import io
+import json
+
+from app.export import LABEL_FIELDS, export_label_rows, export_participant_rows
+from tests.app.utils.participants import admin_headers, label_all, mturk_ids, start_participant
+
+CONTRACT_FIELDS = (
+    "participant,platform,status,synthetic,debug,clip,path,step,state_x,state_y,action,action_name,"
+    "label,response_ms,created_at,updated_at,revision,clip_order,clip_position,oracle_good"
+).split(",")
+
+
+def test_label_rows_have_exactly_the_contract_fields_and_study_facts(client, db):
+    s = start_participant(client, **mturk_ids(worker="AW1"))
+    label_all(client, s, label="bad")
+    rows = export_label_rows(db)
+    assert list(LABEL_FIELDS) == CONTRACT_FIELDS
+    assert len(rows) == 12 and all(list(r) == CONTRACT_FIELDS for r in rows)
+    order = s["clip_order"]
+    assert [r["clip"] for r in rows[::3]] == order  # in viewing order
+    first = next(r for r in rows if r["clip"] == 0 and r["step"] == 0)
+    # paper path goal-left: (0,2) -> (0,1) is S (y decreases), which approaches the goal (2,1)
+    assert (first["path"], first["state_x"], first["state_y"], first["action_name"]) == ("goal-left", 0, 2, "S")
+    assert first["oracle_good"] is True and first["label"] == "bad"
+    assert first["participant"] == s["participant"] and "AW1" not in json.dumps(rows)
+    assert first["clip_order"] == "-".join(map(str, order)) and first["clip_position"] == order.index(0)
+    assert first["created_at"].endswith("Z") and first["status"] == "started"
+    assert first["synthetic"] is False and first["debug"] is False and first["platform"] == "mturk"
+
+
+def test_debug_participants_are_excluded_unless_asked_and_synthetic_are_marked(client, db):
+    label_all(client, start_participant(client, platform="debug"))
+    label_all(client, start_participant(client, platform="synthetic", worker_id="sim-1"))
+    rows = export_label_rows(db)
+    assert len(rows) == 12 and all(r["synthetic"] and r["platform"] == "synthetic" for r in rows)
+    both = export_label_rows(db, include_debug=True)
+    assert len(both) == 24 and sum(r["debug"] for r in both) == 12
+    assert [p["platform"] for p in export_participant_rows(db)] == ["synthetic"]
+
+
+def test_raw_ids_only_on_request(client, db):
+    start_participant(client, **mturk_ids(worker="AWRAW"))
+    start_participant(client, platform="prolific", prolific_pid="PPRAW")
+    hashed = export_participant_rows(db)
+    assert all("RAW" not in json.dumps(p) for p in hashed)
+    raw = export_participant_rows(db, raw_ids=True)
+    assert [p["participant"] for p in raw] == ["AWRAW", "PPRAW"]
+    assert raw[0]["raw_assignment_id"] == "ASSIGN1" and raw[1]["raw_prolific_pid"] == "PPRAW"
+
+
+def test_download_endpoints(client):
+    s = start_participant(client)
+    label_all(client, s)
+    r = client.get("/admin/export/labels.csv", headers=admin_headers())
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    table = list(csv.DictReader(io.StringIO(r.text)))
+    assert list(table[0]) == CONTRACT_FIELDS and len(table) == 12
+    assert {row["oracle_good"] for row in table} == {"true", "false"} and table[0]["synthetic"] == "false"
+    lines = client.get("/admin/export/labels.jsonl", headers=admin_headers()).text.splitlines()
+    assert len(lines) == 12 and list(json.loads(lines[0])) == CONTRACT_FIELDS
+    people = client.get("/admin/export/participants.csv?raw_ids=1", headers=admin_headers()).text
+    assert "raw_worker_id" in people.splitlines()[0] and "WORKER1" in people
+    for path in ("labels.csv", "labels.jsonl", "participants.csv"):
+        assert client.get(f"/admin/export/{path}").status_code == 401
+
+
+def test_abandoned_status_is_computed_from_inactivity(client, db):
+    from datetime import datetime, timedelta, timezone
+
+    start_participant(client)
+    later = datetime.now(timezone.utc) + timedelta(minutes=31)
+    assert export_participant_rows(db, now=later)[0]["status"] == "abandoned"
+    assert export_participant_rows(db)[0]["status"] == "started"

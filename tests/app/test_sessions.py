@@ -1,0 +1,119 @@
+"""POST /api/sessions, GET /api/session: create, resume, counterbalance, one session per worker."""
+
+from sqlalchemy import func, select
+
+from app.models import Participant
+from app.services.study import balanced_latin_square
+from tests.app.utils.participants import SUBMIT_TO, label_all, mturk_ids, start_participant
+
+
+def test_create_then_resume_same_participant_with_new_token(client):
+    first = start_participant(client)
+    assert first["status_code"] == 201
+    assert first["status"] == "started" and first["labels"] == [] and first["next"] is not None
+    again = start_participant(client)
+    assert again["status_code"] == 200
+    assert again["participant"] == first["participant"]
+    assert again["token"] != first["token"]
+    assert client.get("/api/session", headers=first["headers"]).status_code == 401
+    assert client.get("/api/session", headers=again["headers"]).json()["participant"] == first["participant"]
+
+
+def test_pseudonym_is_a_hash_not_the_worker_id(client, db):
+    data = start_participant(client, **mturk_ids(worker="AWORKER42"))
+    assert "AWORKER42" not in data["participant"] and len(data["participant"]) == 32
+    row = db.execute(select(Participant)).scalar_one()
+    assert row.raw_ids["assignment_id"] == "ASSIGN1" and row.raw_ids["turk_submit_to"] == SUBMIT_TO
+
+
+def test_clip_orders_follow_the_balanced_latin_square(client, db):
+    orders = [start_participant(client, **mturk_ids(worker=f"W{i}", assignment=f"A{i}"))["clip_order"]
+              for i in range(5)]
+    square = balanced_latin_square(4)
+    assert orders[:4] == square and orders[4] == square[0]
+    stored = db.execute(select(Participant.clip_order).order_by(Participant.id)).scalars().all()
+    assert stored == ["-".join(map(str, o)) for o in orders]
+
+
+def test_balanced_latin_square_balances_positions_and_successions():
+    for n in (3, 4, 5):
+        rows = balanced_latin_square(n)
+        for position in range(n):
+            column = [row[position] for row in rows]
+            assert sorted(set(column)) == list(range(n)) and len(column) == len(rows)
+        successions = {}
+        for row in rows:
+            for a, b in zip(row, row[1:]):
+                successions[(a, b)] = successions.get((a, b), 0) + 1
+        assert len(successions) == n * (n - 1) and len(set(successions.values())) == 1
+
+
+def test_worker_who_completed_cannot_start_again_under_a_new_assignment(client):
+    first = start_participant(client, **mturk_ids(assignment="A1"))
+    label_all(client, first)
+    assert client.post("/api/complete", headers=first["headers"]).status_code == 200
+    r = client.post("/api/sessions", json={"platform": "mturk", "consent": True, **mturk_ids(assignment="A2")})
+    assert r.status_code == 409
+    assert "already taken part" in r.json()["detail"]
+    # the same assignment (a reload of the final page) still resumes
+    assert start_participant(client, **mturk_ids(assignment="A1"))["status"] == "completed"
+
+
+def test_one_session_per_worker_can_be_switched_off(settings, media_root):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    app = create_app(settings.model_copy(update={"ONE_SESSION_PER_WORKER": False}))
+    with TestClient(app) as client:
+        first = start_participant(client, **mturk_ids(assignment="A1"))
+        label_all(client, first)
+        client.post("/api/complete", headers=first["headers"])
+        second = start_participant(client, **mturk_ids(assignment="A2"))
+        assert second["status_code"] == 201 and second["participant"] != first["participant"]
+    app.state.engine.dispose()
+
+
+def test_unfinished_worker_resumes_under_a_new_assignment_which_becomes_the_submit_target(client):
+    first = start_participant(client, **mturk_ids(assignment="A1"))
+    label_all(client, first)
+    second = start_participant(client, **mturk_ids(assignment="A2"))
+    assert second["participant"] == first["participant"] and len(second["labels"]) == 12
+    done = client.post("/api/complete", headers=second["headers"]).json()
+    assert done["submit"]["fields"]["assignmentId"] == "A2"
+
+
+def test_session_requires_consent_and_platform_ids(client, db):
+    assert client.post("/api/sessions", json={"platform": "debug", "consent": False}).status_code == 422
+    r = client.post("/api/sessions", json={"platform": "mturk", "consent": True, "worker_id": "W"})
+    assert r.status_code == 422 and "assignment_id" in r.json()["detail"]
+    r = client.post("/api/sessions", json={"platform": "mturk", "consent": True,
+                                           **mturk_ids(), "turk_submit_to": "javascript:alert(1)"})
+    assert r.status_code == 422
+    assert client.post("/api/sessions", json={"platform": "prolific", "consent": True}).status_code == 422
+    assert db.execute(select(func.count()).select_from(Participant)).scalar_one() == 0
+
+
+def test_debug_participants_without_ids_are_separate(client):
+    a = start_participant(client, platform="debug")
+    b = start_participant(client, platform="debug")
+    assert a["participant"] != b["participant"] and a["status_code"] == b["status_code"] == 201
+
+
+def test_session_reports_labels_and_next_action_in_clip_order(client):
+    s = start_participant(client)
+    first_clip = s["clip_order"][0]
+    assert s["next"] == {"clip": first_clip, "step": 0}
+    client.put(f"/api/labels/{first_clip}/0", json={"label": "bad", "response_ms": 5}, headers=s["headers"])
+    state = client.get("/api/session", headers=s["headers"]).json()
+    assert state["next"] == {"clip": first_clip, "step": 1}
+    assert state["labels"][0] | {"revision": 1} == {"clip": first_clip, "step": 0, "label": "bad",
+                                                    "response_ms": 5, "revision": 1}
+
+
+def test_participant_cannot_see_another_participants_labels(client):
+    a = start_participant(client, **mturk_ids(worker="WA", assignment="AA"))
+    b = start_participant(client, **mturk_ids(worker="WB", assignment="AB"))
+    label_all(client, a)
+    assert client.get("/api/session", headers=b["headers"]).json()["labels"] == []
+    assert client.get("/api/session", headers={"X-Session-Token": "forged"}).status_code == 401

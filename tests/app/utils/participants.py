@@ -1,0 +1,41 @@
+"""Factories for participants and labels, driven through the public API."""
+
+from __future__ import annotations
+
+from pipeline.study import load_study
+
+SUBMIT_TO = "https://workersandbox.mturk.com/"
+ADMIN_TOKEN = "test-admin-token-0123456789"
+
+
+def mturk_ids(worker: str = "WORKER1", assignment: str = "ASSIGN1", hit: str = "HIT1") -> dict:
+    return {"worker_id": worker, "assignment_id": assignment, "hit_id": hit, "turk_submit_to": SUBMIT_TO}
+
+
+def start_participant(client, platform: str = "mturk", **ids) -> dict:
+    """POST /api/sessions; returns the response JSON plus "headers" for the session token."""
+    if platform == "mturk" and not ids:
+        ids = mturk_ids()
+    response = client.post("/api/sessions", json={"platform": platform, "consent": True, **ids})
+    assert response.status_code in (200, 201), response.text
+    data = response.json()
+    data["headers"] = {"X-Session-Token": data["token"]}
+    data["status_code"] = response.status_code
+    return data
+
+
+def every_action() -> list[tuple[int, int]]:
+    return [(a.clip, a.step) for a in load_study().labelled_actions()]
+
+
+def label_all(client, session: dict, label: str = "good", skip: int = 0) -> None:
+    """Label every action (all but the last ``skip``) with ``label``."""
+    actions = every_action()
+    for clip, step in actions[: len(actions) - skip]:
+        r = client.put(f"/api/labels/{clip}/{step}", json={"label": label, "response_ms": 800},
+                       headers=session["headers"])
+        assert r.status_code == 200, r.text
+
+
+def admin_headers() -> dict:
+    return {"Authorization": f"Bearer {ADMIN_TOKEN}"}

@@ -1,0 +1,203 @@
+"""A full MTurk-style HIT in Debian's chromium, driven by Playwright, against the real server.
+
+The server runs as `clear-study serve` in a subprocess on a free loopback port with
+its own DATA_DIR; the videos are a small real MuJoCo render (320x240). A tiny HTTP
+server on another port plays MTurk's ``turkSubmitTo`` and captures the
+externalSubmit form. The participant uses the keyboard only.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from urllib.parse import parse_qs
+
+import httpx
+import pytest
+from playwright.sync_api import expect, sync_playwright
+
+from pipeline.study import load_study
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--no-first-run"]
+ASSIGNMENT, HIT, WORKER = "ASSIGN-E2E-1", "HIT-E2E-1", "WORKER-E2E-1"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class SubmitCapture(BaseHTTPRequestHandler):
+    """Stands in for MTurk: records each POST to /mturk/externalSubmit."""
+
+    received: list[tuple[str, dict]] = []
+
+    def do_POST(self):  # noqa: N802 - http.server's naming
+        length = int(self.headers.get("Content-Length", 0))
+        form = parse_qs(self.rfile.read(length).decode())
+        SubmitCapture.received.append((self.path, {k: v[0] for k, v in form.items()}))
+        body = b"<!doctype html><title>submitted</title><p>HIT submitted</p>"
+        self.send_response(200)
+        self.send_header("Content-Type", "text/html")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args):
+        pass
+
+
+def render_media(media_root: Path) -> None:
+    """A small real render of the study's four clips."""
+    from app.rendering import ensure_rendered
+
+    ensure_rendered(load_study(), media_root, progress=False, width=320, height=240)
+
+
+@pytest.fixture
+def capture():
+    SubmitCapture.received = []
+    server = ThreadingHTTPServer(("127.0.0.1", free_port()), SubmitCapture)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+    server.server_close()
+
+
+@pytest.fixture
+def server(tmp_path):
+    data_dir = tmp_path / "data"
+    render_media(data_dir / "media")
+    port = free_port()
+    env = {**os.environ, "DATA_DIR": str(data_dir), "ADMIN_TOKEN": "e2e-admin-token-0123456789",
+           "ENVIRONMENT": "development"}
+    for name in ("DATABASE_URL", "MEDIA_DIR", "STUDY_FILE", "ONE_SESSION_PER_WORKER"):
+        env.pop(name, None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port), "--no-render"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(f"{base}/api/study", timeout=1).status_code == 200:
+                break
+        except httpx.TransportError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError(f"server did not start: {proc.stdout.read()}")
+        time.sleep(0.2)
+    yield base, data_dir / "clear_study.sqlite"
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def rows(db_path: Path, sql: str) -> list[tuple]:
+    with sqlite3.connect(db_path) as conn:
+        return conn.execute(sql).fetchall()
+
+
+def table_counts(db_path: Path) -> list[int]:
+    return [rows(db_path, f"SELECT COUNT(*) FROM {t}")[0][0] for t in ("participants", "labels", "label_events")]
+
+
+def assert_no_horizontal_scroll(page) -> None:
+    assert page.evaluate("document.documentElement.scrollWidth") <= 1280
+
+
+def test_full_hit_with_the_keyboard(server, capture, tmp_path):
+    base, db_path = server
+    study = load_study()
+    told = {(a.clip, a.step): a.told_good for a in study.labelled_actions()}
+    segments = {c["index"]: c["steps"] for c in httpx.get(f"{base}/api/study").json()["clips"]}
+    with sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"), executable_path="/usr/bin/chromium", headless=True,
+            args=CHROMIUM_ARGS, viewport={"width": 1280, "height": 720},
+        )
+        page = context.pages[0] if context.pages else context.new_page()
+        page.set_default_timeout(30_000)
+
+        # Preview: shows the task, cannot start, writes nothing.
+        page.goto(f"{base}/study?assignmentId=ASSIGNMENT_ID_NOT_AVAILABLE&hitId={HIT}")
+        expect(page.get_by_text("This is a preview")).to_be_visible()
+        expect(page.get_by_role("button", name="Accept the HIT to start")).to_be_disabled()
+        assert_no_horizontal_scroll(page)
+        assert table_counts(db_path) == [0, 0, 0]
+
+        # Accepted: consent and instructions by keyboard (each step focuses its button).
+        page.goto(f"{base}/study?assignmentId={ASSIGNMENT}&hitId={HIT}&workerId={WORKER}"
+                  f"&turkSubmitTo={capture}")
+        expect(page.locator("#consent-button")).to_be_focused()
+        assert table_counts(db_path) == [0, 0, 0]
+        assert_no_horizontal_scroll(page)
+        page.keyboard.press("Enter")
+        expect(page.locator("#start-button")).to_be_focused()
+        page.keyboard.press("Enter")
+
+        good = page.get_by_role("button", name="Good", exact=True)
+        bad = page.get_by_role("button", name="Bad", exact=True)
+        order = [int(c) for c in rows(db_path, "SELECT clip_order FROM participants")[0][0].split("-")]
+        sequence = [(clip, step) for clip in order for step in range(len(study.paths[clip].cells) - 1)]
+        for n, (clip, step) in enumerate(sequence, start=1):
+            if n == 7:  # reload midway: the page resumes at the first unlabelled action
+                page.reload()
+            expect(page.locator("#progress")).to_have_text(
+                f"Video {order.index(clip) + 1} of 4 · move {step + 1} of {len(study.paths[clip].cells) - 1}")
+            # disabled until the segment has played, then focused for the keyboard
+            expect(good).to_be_enabled(timeout=30_000)
+            expect(bad).to_be_enabled()
+            expect(good).to_be_focused()
+            if n == 1:  # the video really played this action's segment and paused at its end
+                assert_no_horizontal_scroll(page)
+                video = page.evaluate("(() => { const v = document.getElementById('clip-video');"
+                                      " return {paused: v.paused, t: v.currentTime, ready: v.readyState,"
+                                      " src: v.currentSrc}; })()")
+                segment = segments[clip][step]
+                assert video["paused"] and video["ready"] >= 2 and video["src"].endswith((".mp4", ".webm"))
+                assert segment["end"] - 0.1 <= video["t"] <= segment["end"] + 0.2, (video, segment)
+            page.keyboard.press("g" if told[(clip, step)] else "b")
+            if n < len(sequence):
+                expect(page.locator("#save-status")).to_have_text(f"Saved ({n} of 12).")
+
+        # The page posts the externalSubmit form only after the server confirmed completion.
+        deadline = time.monotonic() + 30
+        while not SubmitCapture.received and time.monotonic() < deadline:
+            time.sleep(0.1)
+        expect(page.get_by_text("HIT submitted")).to_be_visible()
+
+        # The same worker under another assignment cannot take part again.
+        page.goto(f"{base}/study?assignmentId=ASSIGN-E2E-2&hitId={HIT}&workerId={WORKER}&turkSubmitTo={capture}")
+        expect(page.locator("#consent-button")).to_be_focused()
+        page.keyboard.press("Enter")
+        expect(page.get_by_role("heading", name="You have already taken part")).to_be_visible()
+        context.close()
+
+    assert len(SubmitCapture.received) == 1
+    path, form = SubmitCapture.received[0]
+    (code, status), = rows(db_path, "SELECT completion_code, status FROM participants")  # still one participant
+    assert path == "/mturk/externalSubmit"
+    assert form == {"assignmentId": ASSIGNMENT, "completionCode": code}
+    assert status == "submitted"
+    labels = rows(db_path, "SELECT clip, step, label, revision, response_ms FROM labels")
+    assert len(labels) == 12
+    assert {(c, s): lab for c, s, lab, _, _ in labels} == {k: "good" if v else "bad" for k, v in told.items()}
+    assert all(rev == 1 and 0 <= ms < 60_000 for _, _, _, rev, ms in labels)
