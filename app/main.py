@@ -18,8 +18,8 @@ from fastapi.staticfiles import StaticFiles
 from app.api.routes import admin, export, labels, replay, sessions
 from app.api.routes import study as study_routes
 from app.core.config import Settings, get_settings
-from app.core.db import ensure_sqlite_directory, make_engine, session_factory, upgrade_to_head
-from app.core.http import BodyLimitMiddleware, SecurityHeadersMiddleware
+from app.core.db import ensure_sqlite_directory, make_engine, pool_capacity, session_factory, upgrade_to_head
+from app.core.http import BodyLimitMiddleware, DatabaseSlotsMiddleware, SecurityHeadersMiddleware
 from app.core.security import resolve_pseudonym_secret
 from app.media import StudyMedia, find_rendered
 from app.services.study import RunningStudy, record_study
@@ -65,6 +65,7 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.MAX_BODY_BYTES)
     app.add_middleware(SecurityHeadersMiddleware)
+    app.add_middleware(DatabaseSlotsMiddleware, slots=pool_capacity(engine))
     for module in (study_routes, sessions, labels, admin, export, replay):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")

@@ -23,6 +23,20 @@ MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
 
 _WRITE_LOCKS: dict[int, threading.Lock] = {}
 
+#: (pool_size, max_overflow): SQLite connections are cheap, so a request never waits for one;
+#: PostgreSQL's are shared with other workers and the server's max_connections.
+SQLITE_POOL = (16, 240)
+POSTGRES_POOL = (10, 20)
+
+
+def pool_capacity(engine: Engine) -> int:
+    """How many connections ``engine``'s QueuePool hands out at most (size + max overflow).
+
+    Read from the pool itself (SQLAlchemy keeps max_overflow only as ``_max_overflow``),
+    so that whatever built the engine, the answer is the pool's real capacity.
+    """
+    return engine.pool.size() + max(getattr(engine.pool, "_max_overflow", 0), 0)
+
 
 def make_engine(url: str, *, sqlite_synchronous: str = "NORMAL") -> Engine:
     """An engine for ``url``; SQLite files get WAL, the chosen ``synchronous`` and a busy timeout."""
@@ -30,8 +44,8 @@ def make_engine(url: str, *, sqlite_synchronous: str = "NORMAL") -> Engine:
         engine = create_engine(
             url,
             connect_args={"check_same_thread": False, "timeout": 30},
-            pool_size=16,
-            max_overflow=240,  # SQLite connections are cheap; a request never waits for one
+            pool_size=SQLITE_POOL[0],
+            max_overflow=SQLITE_POOL[1],
         )
 
         @event.listens_for(engine, "connect")
@@ -45,7 +59,7 @@ def make_engine(url: str, *, sqlite_synchronous: str = "NORMAL") -> Engine:
 
         _WRITE_LOCKS[id(engine)] = threading.Lock()
         return engine
-    return create_engine(url, pool_size=10, max_overflow=20, pool_pre_ping=True)
+    return create_engine(url, pool_size=POSTGRES_POOL[0], max_overflow=POSTGRES_POOL[1], pool_pre_ping=True)
 
 
 @contextmanager

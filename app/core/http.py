@@ -5,6 +5,7 @@ Written as plain ASGI (not BaseHTTPMiddleware) because it sits on the label path
 
 from __future__ import annotations
 
+import asyncio
 import json
 from urllib.parse import parse_qs, urlsplit
 
@@ -63,6 +64,29 @@ class BodyLimitMiddleware:
         except BodyTooLarge:
             if not started:
                 await _send_json(send, 413, f"request body larger than {self.max_bytes} bytes")
+
+
+class DatabaseSlotsMiddleware:
+    """At most ``slots`` requests to database-backed paths at a time; the others wait here.
+
+    A request keeps its pooled connection while it waits for a worker thread between its
+    dependency, endpoint and cleanup steps; with more requests in flight than the pool has
+    connections, the threads could all wait for connections that only thread-less requests
+    hold (a deadlock until pool_timeout). Waiting here holds neither.
+    """
+
+    def __init__(self, app, slots: int) -> None:
+        self.app = app
+        self.slots = slots
+        self.semaphore: asyncio.Semaphore | None = None  # created on the server's event loop
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or not scope["path"].startswith(("/api/", "/admin")):
+            return await self.app(scope, receive, send)
+        if self.semaphore is None:
+            self.semaphore = asyncio.Semaphore(self.slots)
+        async with self.semaphore:
+            await self.app(scope, receive, send)
 
 
 class SecurityHeadersMiddleware:

@@ -1,0 +1,117 @@
+"""Kill -9 the real server in the middle of a load, restart it on the same database, lose nothing.
+And the real server's own log output never holds a token or a raw platform ID.
+
+Simulated participants (tests/participants.py) take sessions concurrently against
+``clear-study serve`` in a subprocess (placeholder clips, SQLite in a temp
+DATA_DIR). Once a good share of the labels is in, the server's process group gets
+SIGKILL: no shutdown code runs. The clients keep retrying with backoff while the
+server is restarted on the same port and database. Afterwards every label that
+got a 2xx is stored with its value, no participant x clip x step row exists
+twice, SQLite's integrity check passes and every participant has completed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import sqlite3
+import time
+
+import httpx
+
+from app.media import write_placeholder_media
+from pipeline.study import load_study
+from tests.live_server import LiveServer
+from tests.participants import run_crowd, verify_acknowledged
+
+PARTICIPANTS = 40
+CONCURRENCY = 20
+KILL_AFTER_LABELS = 120  # of 40 x 12 = 480: the kill lands in the middle of the load
+RETRY_SECONDS = 90.0
+ADMIN_TOKEN = "e2e-admin-token-0123456789"
+
+
+def count_labels(db_path) -> int:
+    """Committed label rows, read by a separate SQLite connection (WAL: never blocks the server)."""
+    try:
+        with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=5) as conn:
+            return conn.execute("SELECT count(*) FROM labels").fetchone()[0]
+    except sqlite3.OperationalError:  # not migrated yet
+        return 0
+
+
+async def kill_and_restart(server: LiveServer, db_path, deadline: float) -> int:
+    """Wait for KILL_AFTER_LABELS committed labels, SIGKILL the server, start it again; labels at the kill."""
+    while count_labels(db_path) < KILL_AFTER_LABELS:
+        if time.monotonic() > deadline:
+            raise AssertionError("the load never reached the kill point")
+        await asyncio.sleep(0.02)
+    server.kill()
+    at_kill = count_labels(db_path)
+    await asyncio.sleep(0.5)  # clients now see refused connections and back off
+    await asyncio.to_thread(server.start)
+    return at_kill
+
+
+def live_server(tmp_path) -> tuple[LiveServer, object]:
+    """``clear-study serve`` on placeholder clips and SQLite in ``tmp_path``; (server, database file)."""
+    data_dir = tmp_path / "data"
+    write_placeholder_media(load_study(), data_dir / "media")
+    db_path = data_dir / "clear_study.sqlite"
+    server = LiveServer(tmp_path / "server.log", {
+        "DATA_DIR": str(data_dir), "ADMIN_TOKEN": ADMIN_TOKEN, "ENVIRONMENT": "development",
+        "DATABASE_URL": f"sqlite:///{db_path}",
+    })
+    return server.start(), db_path
+
+
+def test_sigkill_mid_load_loses_no_acknowledged_label(tmp_path):
+    server, db_path = live_server(tmp_path)
+    try:
+        async def scenario():
+            deadline = time.monotonic() + RETRY_SECONDS
+            crowd = asyncio.create_task(run_crowd(server.url, PARTICIPANTS, concurrency=CONCURRENCY, seed=7,
+                                                  retry_until=deadline, timeout_s=10.0, worker_prefix="CRASH"))
+            at_kill = await kill_and_restart(server, db_path, deadline)
+            return await crowd, at_kill
+
+        runs, labels_at_kill = asyncio.run(scenario())
+    finally:
+        server.stop()
+
+    assert KILL_AFTER_LABELS <= labels_at_kill < PARTICIPANTS * 12, "the kill did not land mid-load"
+    assert any(run.errors for run in runs), "no client saw the crash"
+    assert [r.worker_id for r in runs if not r.completed] == []
+    check = verify_acknowledged(f"sqlite:///{db_path}", runs)
+    assert check.acknowledged > labels_at_kill
+    assert (check.missing, check.different, check.duplicated) == ([], [], [])
+    with sqlite3.connect(db_path) as conn:
+        assert conn.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
+        assert conn.execute("SELECT count(*) FROM labels").fetchone()[0] == PARTICIPANTS * 12
+        assert conn.execute("SELECT count(*) FROM participants").fetchone()[0] == PARTICIPANTS
+
+
+def test_the_server_log_holds_no_token_or_raw_platform_id(tmp_path):
+    """A whole MTurk-style HIT (entry URL with IDs, session, labels, completion) plus an admin login."""
+    server, _ = live_server(tmp_path)
+    worker, assignment = "AWORKERRAW4242", "ASSIGNRAW4343"
+    try:
+        with httpx.Client(base_url=server.url, timeout=10) as http:
+            entry = http.get("/study", params={"assignmentId": assignment, "hitId": "HITRAW", "workerId": worker,
+                                               "turkSubmitTo": "https://workersandbox.mturk.com"})
+            assert entry.status_code == 200
+            session = http.post("/api/sessions", json={
+                "platform": "mturk", "worker_id": worker, "assignment_id": assignment, "hit_id": "HITRAW",
+                "turk_submit_to": "https://workersandbox.mturk.com", "consent": True}).json()
+            token = {"X-Session-Token": session["token"]}
+            for action in load_study().labelled_actions():
+                assert http.put(f"/api/labels/{action.clip}/{action.step}", json={"label": "good", "response_ms": 9},
+                                headers=token).status_code == 200
+            code = http.post("/api/complete", headers=token).json()["completion_code"]
+            assert http.get("/admin/login", params={"token": ADMIN_TOKEN}).status_code == 303
+            assert http.get("/api/session", headers={"X-Session-Token": "forged-but-logged?"}).status_code == 401
+    finally:
+        server.stop()
+    log = server.log_path.read_text(errors="replace")
+    assert "CLEAR Study server" in log  # the log was captured at all
+    for secret in (worker, assignment, "HITRAW", session["token"], ADMIN_TOKEN, code, "forged-but-logged?"):
+        assert secret not in log

@@ -1,0 +1,36 @@
+"""Tiny-budget smoke test of bench/load.py: the default single process, and N workers on each database."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bench import load
+
+
+def test_default_run_verifies_every_label(tmp_path, capsys):
+    out = tmp_path / "figures.json"
+    assert load.main(["--participants", "6", "--concurrency", "3", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "labels/s" in printed and "-> OK" in printed
+    record = json.loads(out.read_text())
+    assert record["figures"]["labels_acknowledged"] == 6 * 12
+    assert record["verified"] == {"acknowledged": 72, "missing": 0, "different": 0, "duplicated": 0, "ok": True}
+    assert set(record["figures"]["latency_ms"]) == {"study", "session", "label", "complete"}
+
+
+def test_two_workers_on_each_database(database_url, tmp_path):
+    out = tmp_path / "figures.json"
+    assert load.main(["--participants", "6", "--concurrency", "6", "--workers", "2",
+                      "--database-url", database_url, "--json", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["backend"] == database_url.split(":")[0].split("+")[0]
+    assert record["verified"]["ok"] and record["figures"]["completed"] == 6
+
+
+def test_url_must_be_loopback(capsys):
+    with pytest.raises(SystemExit) as exited:
+        load.parse_args(["--url", "http://example.org", "--database-url", "sqlite:///x.sqlite"])
+    assert exited.value.code == 2
+    assert "loopback" in capsys.readouterr().err
