@@ -1,0 +1,107 @@
+"""Speed and memory of the simulation sweep (issue 2, item 9). Prints figures; asserts nothing.
+
+    .venv/bin/python bench/simulate.py              # all three measurements, each in a fresh process
+    .venv/bin/python bench/simulate.py --part sweep --jobs 2
+    .venv/bin/python bench/simulate.py --part ratio
+    .venv/bin/python bench/simulate.py --part big
+
+- sweep: the full default sweep (6 placements × 7 algorithms × 100 runs × 750
+  episodes, 15×15) through pipeline.experiment.run_sweep: wall time,
+  agent-steps/s, peak RSS of this process and of its (reaped) worker processes.
+- ratio: per run-episode time of the plain reference (pipeline.reference, one
+  run per call, sklearn MultinomialNB) against the batched engine on the same
+  configuration (the paper's seven learners, distractor (0,0), 15×15), the
+  reference on few runs, the engine on many.
+- big: peak RSS of a 50×50 sweep of 100 runs (all six placements × seven
+  learners, few episodes: memory is set by the state tables, not the length).
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import subprocess
+import sys
+import time
+
+
+def _peak_rss_mb() -> tuple[float, float]:
+    """Peak RSS in MB of this process and of its largest reaped child (Linux: ru_maxrss in KB)."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return own, children
+
+
+def _shutdown_workers() -> None:
+    # reap loky's reusable workers so RUSAGE_CHILDREN includes them
+    from joblib.externals.loky import get_reusable_executor
+
+    get_reusable_executor().shutdown(wait=True)
+
+
+def _sweep(grid: int, runs: int, episodes: int, jobs: int, label: str) -> None:
+    from pipeline.experiment import PAPER_ALGORITHMS, SweepConfig, paper_placements, run_sweep
+
+    config = SweepConfig(grid=grid, runs=runs, episodes=episodes, placements=paper_placements(grid))
+    start = time.perf_counter()
+    run_sweep(config, jobs=jobs)
+    wall = time.perf_counter() - start
+    _shutdown_workers()
+    steps = len(config.placements) * len(PAPER_ALGORITHMS) * runs * episodes * 2 * grid
+    own, children = _peak_rss_mb()
+    print(f"{label}: {len(config.placements)} placements x {len(PAPER_ALGORITHMS)} algorithms x {runs} runs x "
+          f"{episodes} episodes on {grid}x{grid}, --jobs {jobs}")
+    print(f"  wall time        {wall:.1f} s")
+    print(f"  agent-steps/s    {steps / wall:,.0f}  ({steps:,} agent-steps)")
+    print(f"  peak RSS         {max(own, children):,.0f} MB (main {own:,.0f} MB, largest worker {children:,.0f} MB)")
+
+
+def _ratio(reference_episodes: int, batched_runs: int) -> None:
+    from pipeline.engine import AgentSpec, run_batch
+    from pipeline.reference import run_reference
+    from pipeline.task import ReachTask
+    from pipeline.teacher import static_p_star
+
+    task = ReachTask(grid=15, distractor=(0, 0))
+    agents = [AgentSpec("q"), AgentSpec("clear")] + [AgentSpec("ps", C=c) for c in (0.1, 0.25, 0.75, 0.9, static_p_star(task))]
+    start = time.perf_counter()
+    for agent in agents:
+        run_reference(task, agent, episodes=reference_episodes, seed=0, run=0)
+    reference = (time.perf_counter() - start) / (len(agents) * reference_episodes)
+    start = time.perf_counter()
+    run_batch(task, agents, runs=batched_runs, episodes=reference_episodes, seed=0)
+    batched = (time.perf_counter() - start) / (len(agents) * batched_runs * reference_episodes)
+    print(f"ratio: the paper's 7 learners, 15x15, distractor (0,0), {reference_episodes} episodes; "
+          f"reference 1 run per learner, batched {batched_runs} runs per learner in one call")
+    print(f"  reference        {reference * 1e3:.2f} ms per run-episode")
+    print(f"  batched          {batched * 1e3:.4f} ms per run-episode")
+    print(f"  speed-up         {reference / batched:,.0f}x per run")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--part", choices=("all", "sweep", "ratio", "big"), default="all")
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes for the sweeps (default 2)")
+    parser.add_argument("--runs", type=int, default=100)
+    parser.add_argument("--episodes", type=int, default=750, help="episodes of the full sweep (default 750)")
+    parser.add_argument("--big-episodes", type=int, default=10, help="episodes of the 50x50 sweep (default 10)")
+    parser.add_argument("--ratio-episodes", type=int, default=30, help="episodes of the speed-ratio runs (default 30)")
+    args = parser.parse_args(argv)
+    if args.part == "all":
+        # a fresh process per measurement, so each peak RSS is its own
+        for part in ("sweep", "ratio", "big"):
+            forwarded = [f"--jobs={args.jobs}", f"--runs={args.runs}", f"--episodes={args.episodes}",
+                         f"--big-episodes={args.big_episodes}", f"--ratio-episodes={args.ratio_episodes}"]
+            subprocess.run([sys.executable, __file__, f"--part={part}", *forwarded], check=True)
+        return 0
+    if args.part == "sweep":
+        _sweep(15, args.runs, args.episodes, args.jobs, "full sweep")
+    elif args.part == "ratio":
+        _ratio(args.ratio_episodes, args.runs)
+    else:
+        _sweep(50, args.runs, args.big_episodes, args.jobs, "50x50 sweep")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,595 @@
+"""The paper's simulation sweep (Section IV-A): placements × algorithms × runs × episodes.
+
+A sweep is described by a :class:`SweepConfig`. Its runs are cut into chunks
+of a fixed number of runs; each chunk is one call of the batched engine
+(:func:`pipeline.engine.run_batch`) that runs every algorithm of one placement
+in lockstep, for runs ``first_run .. first_run + n - 1``, with the placement's
+seed drawn from ``SeedSequence(seed, spawn_key=(x, y))``. The engine gives each
+(agent, run) row its own random stream keyed on that seed and the run number,
+so a chunk's rows are exactly those of one unchunked call: the results are the
+same for every ``jobs``, backend and chunk size, and a placement's results do
+not depend on which other placements or algorithms are run.
+
+p*: Policy Shaping with ``C = p*`` ("ps-pstar") needs p* before its runs. It
+is :func:`pipeline.teacher.static_p_star`: the fraction of the teacher's
+verdicts that agree with the oracle aimed at the true goal, over every start
+cell × action, each equally weighted. It is known before any run and the same
+for every learner. The engine's measured p* (over the feedback actually given
+on visited pairs) is recorded beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.clear import CLEARConfig
+
+#: The paper's algorithms, in the order of Fig. 4's legends: Q, CLEAR, PS with five C.
+PAPER_ALGORITHMS: tuple[str, ...] = ("q", "clear", "ps-0.1", "ps-0.25", "ps-0.75", "ps-0.9", "ps-pstar")
+
+#: The paper's six distractor placements in Table I's row order, in the paper's N notation.
+PAPER_PLACEMENTS: tuple[str, ...] = ("0,0", "N-1,0", "N-1,N-2", "0,N-1", "N-2,N-1", "N-1,N-1")
+
+#: Runs per engine call. Fixed (not derived from --jobs) so that results do not depend on it.
+CHUNK_RUNS = 25
+
+#: Names accepted by ``--backend``; loky is joblib's default process pool.
+BACKENDS: tuple[str, ...] = ("loky", "dask", "ray")
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One learner of the sweep, parsed from its ``--algorithms`` name."""
+
+    name: str
+    """The name as given: ``q``, ``clear``, ``ps-<C>`` or ``ps-pstar``."""
+    kind: str
+    """The engine's agent kind: ``"q"``, ``"ps"`` or ``"clear"``."""
+    C: float | None
+    """Policy Shaping trust; CLEAR's own C comes from its CLEARConfig; None for ``q`` and for ps-pstar before p* is known."""
+    clear: CLEARConfig | None = None
+    """For kind "clear": its own options, overriding the sweep's (lets several CLEAR readings run in lockstep)."""
+
+    @property
+    def needs_p_star(self) -> bool:
+        return self.name == "ps-pstar"
+
+
+def parse_algorithms(text: str | Sequence[str], clear: CLEARConfig | None = None) -> tuple[Algorithm, ...]:
+    """Parse a comma list such as ``"q,clear,ps-0.1,ps-pstar"`` (case-insensitive).
+
+    Raises ValueError for an unknown name, a C outside [0, 1], a duplicate or an empty list.
+    """
+    names = [t.strip().lower() for t in (text.split(",") if isinstance(text, str) else text)]
+    names = [n for n in names if n]
+    if not names:
+        raise ValueError("--algorithms: no algorithm given")
+    clear = clear or CLEARConfig()
+    parsed: list[Algorithm] = []
+    for name in names:
+        if name == "q":
+            parsed.append(Algorithm(name, "q", None))
+        elif name == "clear":
+            parsed.append(Algorithm(name, "clear", float(clear.C)))
+        elif name == "ps-pstar":
+            parsed.append(Algorithm(name, "ps", None))
+        elif name.startswith("ps-"):
+            try:
+                c = float(name[3:])
+            except ValueError:
+                raise ValueError(f"--algorithms: unknown algorithm {name!r} (use q, clear, ps-<C> or ps-pstar)") from None
+            if not 0.0 <= c <= 1.0:
+                raise ValueError(f"--algorithms: C of {name!r} is outside [0, 1]")
+            parsed.append(Algorithm(name, "ps", c))
+        else:
+            raise ValueError(f"--algorithms: unknown algorithm {name!r} (use q, clear, ps-<C> or ps-pstar)")
+    seen = [a.name for a in parsed]
+    duplicates = sorted({n for n in seen if seen.count(n) > 1})
+    if duplicates:
+        raise ValueError(f"--algorithms: {', '.join(duplicates)} given twice")
+    return tuple(parsed)
+
+
+_COORD = re.compile(r"^\s*(?:(\d+)|N\s*(?:-\s*(\d+))?)\s*$", re.IGNORECASE)
+
+
+def _coordinate(token: str, grid: int) -> int:
+    m = _COORD.match(token)
+    if m is None:
+        raise ValueError(f"--placements: {token.strip()!r} is not a coordinate (an integer or N-k)")
+    if m.group(1) is not None:
+        return int(m.group(1))
+    return grid - int(m.group(2) or 0)
+
+
+def parse_cell(text: str, grid: int) -> tuple[int, int]:
+    """``"3,4"`` or ``"N-1,0"`` -> ``(x, y)`` on an N×N grid; raises ValueError if outside it."""
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise ValueError(f"--placements: {text.strip()!r} is not an x,y pair")
+    x, y = (_coordinate(p, grid) for p in parts)
+    if not (0 <= x < grid and 0 <= y < grid):
+        raise ValueError(f"--placements: ({x}, {y}) is outside the {grid}x{grid} grid")
+    return x, y
+
+
+def paper_placements(grid: int) -> tuple[tuple[int, int], ...]:
+    """The paper's six distractor placements on an N×N grid, in Table I's row order."""
+    return tuple(parse_cell(p, grid) for p in PAPER_PLACEMENTS)
+
+
+def parse_placements(text: str, grid: int) -> tuple[tuple[int, int], ...]:
+    """Parse ``--placements``: ``all``, or x,y pairs separated by ``;`` or spaces.
+
+    Coordinates are integers or ``N-k`` (``"N-1,0"``). A flat comma list with
+    an even count (``"0,0,14,0"``) is read as consecutive pairs. Duplicates are
+    dropped, order is kept. Raises ValueError for a cell outside the grid.
+    """
+    text = text.strip()
+    if text.lower() == "all":
+        return paper_placements(grid)
+    pairs = [p for p in re.split(r"[;\s]+", re.sub(r"\s*,\s*", ",", text)) if p]
+    if len(pairs) == 1 and pairs[0].count(",") > 1:
+        tokens = pairs[0].split(",")
+        if len(tokens) % 2:
+            raise ValueError(f"--placements: {text!r} has an odd number of coordinates")
+        pairs = [f"{tokens[i]},{tokens[i + 1]}" for i in range(0, len(tokens), 2)]
+    if not pairs:
+        raise ValueError("--placements: no placement given")
+    cells = [parse_cell(p, grid) for p in pairs]
+    return tuple(dict.fromkeys(cells))
+
+
+def placement_label(cell: tuple[int, int], grid: int) -> str:
+    """The paper's name of a placement, e.g. ``"(N-1, 0)"``, or plain ``"(x, y)"`` for others."""
+
+    def name(v: int) -> str:
+        k = grid - v
+        return str(v) if v == 0 or k > 2 else ("N" if k == 0 else f"N-{k}")
+
+    return f"({name(cell[0])}, {name(cell[1])})"
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Everything that determines a sweep's results; saved with every result."""
+
+    grid: int = 15
+    """N of the N×N reaching grid; the true goal is (N-1, N-1), an episode lasts 2N steps."""
+    runs: int = 100
+    """Independent runs per placement × algorithm."""
+    episodes: int = 750
+    """Episodes per run (the learning-curve length)."""
+    placements: tuple[tuple[int, int], ...] = field(default_factory=lambda: paper_placements(15))
+    """Distractor cells (x, y), in output order."""
+    algorithms: tuple[str, ...] = PAPER_ALGORITHMS
+    """Algorithm names as parsed by :func:`parse_algorithms`."""
+    seed: int = 0
+    """Root seed; chunk seeds derive from it, the placement and the chunk index."""
+    feedback_rate: float = 0.8
+    """Probability that the simulated teacher gives feedback on an action (paper: 80%)."""
+    end_at_goal: bool = False
+    """Sensitivity option: end the episode when the true goal is reached (paper: it does not end)."""
+    clear: CLEARConfig = field(default_factory=CLEARConfig)
+    """CLEAR's interpretation options (see pipeline.clear)."""
+    chunk_runs: int = CHUNK_RUNS
+    """Runs per engine call; bounds memory and sets the unit of parallel work (results do not depend on it)."""
+
+    def __post_init__(self) -> None:
+        if self.grid < 2:
+            raise ValueError(f"--grid must be at least 2, got {self.grid}")
+        if self.runs < 1:
+            raise ValueError(f"--runs must be at least 1, got {self.runs}")
+        if self.episodes < 2:
+            raise ValueError(f"--episodes must be at least 2 (the AUC needs two points), got {self.episodes}")
+        if self.chunk_runs < 1:
+            raise ValueError(f"chunk_runs must be at least 1, got {self.chunk_runs}")
+        if not 0.0 <= self.feedback_rate <= 1.0:
+            raise ValueError(f"feedback rate {self.feedback_rate} is outside [0, 1]")
+        if not self.placements:
+            raise ValueError("no placement given")
+        for x, y in self.placements:
+            if not (0 <= x < self.grid and 0 <= y < self.grid):
+                raise ValueError(f"placement ({x}, {y}) is outside the {self.grid}x{self.grid} grid")
+        parse_algorithms(self.algorithms, self.clear)
+
+    @property
+    def parsed_algorithms(self) -> tuple[Algorithm, ...]:
+        return parse_algorithms(self.algorithms, self.clear)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict of every field (placements as [x, y] lists)."""
+        d = dataclasses.asdict(self)
+        d["placements"] = [list(p) for p in self.placements]
+        d["algorithms"] = list(self.algorithms)
+        return d
+
+
+@dataclass
+class SweepResult:
+    """Learning curves of a sweep.
+
+    ``returns[(placement, algorithm)]`` has shape ``(runs, episodes)``: the
+    return of each episode of each run. ``C[(placement, algorithm)]`` is the
+    trust used (None for Q). ``p_star[placement]`` is the p* used as PS-p*'s C
+    (:func:`pipeline.teacher.static_p_star`); ``p_star_measured[(placement,
+    algorithm)]`` is the fraction of the feedback that learner received, over
+    all its runs, that agrees with the true-goal oracle (None if it got none).
+    """
+
+    config: SweepConfig
+    returns: dict[tuple[tuple[int, int], str], np.ndarray]
+    C: dict[tuple[tuple[int, int], str], float | None]
+    p_star: dict[tuple[int, int], float]
+    p_star_measured: dict[tuple[tuple[int, int], str], float | None]
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """One engine call: every algorithm at one placement, for a slice of the runs."""
+
+    placement: tuple[int, int]
+    first_run: int
+    runs: int
+    algorithms: tuple[Algorithm, ...]
+
+
+def placement_seed(root: int, placement: tuple[int, int]) -> int:
+    """The engine seed of a placement: a 63-bit int from SeedSequence(root) keyed on (x, y)."""
+    ss = np.random.SeedSequence(root, spawn_key=(int(placement[0]), int(placement[1])))
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def chunk_sizes(runs: int, chunk_runs: int) -> list[int]:
+    """``runs`` cut into chunks of ``chunk_runs`` (the last one smaller if it does not divide)."""
+    sizes = [chunk_runs] * (runs // chunk_runs)
+    return sizes + [runs % chunk_runs] if runs % chunk_runs else sizes
+
+
+def make_task(config: SweepConfig, placement: tuple[int, int]):
+    """The paper's reaching task on ``config.grid`` with the distractor at ``placement``."""
+    from pipeline.task import ReachTask
+
+    return ReachTask(grid=config.grid, distractor=tuple(placement), end_at_goal=config.end_at_goal)
+
+
+def sweep_p_star(config: SweepConfig, placement: tuple[int, int]) -> float:
+    """p* of a placement, known before any run: :func:`pipeline.teacher.static_p_star`."""
+    from pipeline.teacher import static_p_star
+
+    return static_p_star(make_task(config, placement))
+
+
+def _agent(config: SweepConfig, algorithm: Algorithm, p_star: float):
+    from pipeline.engine import AgentSpec
+
+    if algorithm.kind == "q":
+        return AgentSpec(kind="q")
+    if algorithm.kind == "clear":
+        # the engine takes CLEAR's C from clear.C
+        return AgentSpec(kind="clear", clear=algorithm.clear if algorithm.clear is not None else config.clear)
+    return AgentSpec(kind="ps", C=float(p_star if algorithm.needs_p_star else algorithm.C))
+
+
+def run_chunk(config: SweepConfig, chunk: _Chunk) -> tuple[_Chunk, np.ndarray, np.ndarray, np.ndarray]:
+    """Run one chunk with the batched engine.
+
+    Returns the chunk, its returns ``(n_algorithms, chunk.runs, episodes)``,
+    and per algorithm the feedback given and the part of it agreeing with the
+    true-goal oracle, each ``(n_algorithms,)`` summed over the chunk's runs.
+    """
+    from pipeline.engine import run_batch
+
+    p_star = sweep_p_star(config, chunk.placement)
+    result = run_batch(
+        make_task(config, chunk.placement),
+        [_agent(config, a, p_star) for a in chunk.algorithms],
+        runs=chunk.runs,
+        episodes=config.episodes,
+        seed=placement_seed(config.seed, chunk.placement),
+        feedback_rate=config.feedback_rate,
+        first_run=chunk.first_run,
+    )
+    return (chunk, np.asarray(result.returns, dtype=np.float64),
+            np.asarray(result.feedback_given).sum(axis=1), np.asarray(result.feedback_agreeing).sum(axis=1))
+
+
+def _parallel_results(config: SweepConfig, chunks: list[_Chunk], jobs: int, backend: str) -> Iterator[tuple]:
+    """Results of ``run_chunk`` for every chunk, in completion order."""
+    from joblib import Parallel, delayed, parallel_config
+
+    if backend == "loky" and jobs == 1:
+        yield from (run_chunk(config, c) for c in chunks)
+        return
+    settings = parallel_config(backend="loky", n_jobs=jobs) if backend == "loky" else _cluster_backend(backend, jobs)
+    with settings:
+        yield from Parallel(return_as="generator_unordered")(delayed(run_chunk)(config, c) for c in chunks)
+
+
+def _cluster_backend(backend: str, jobs: int):
+    """A joblib parallel_config that sends chunks to an existing Dask or Ray cluster.
+
+    Dask: the current ``distributed.Client`` if one exists, else a new client to
+    ``DASK_SCHEDULER_ADDRESS`` (dask's own setting; without it dask starts a
+    local cluster). Ray: ``ray.init(address=RAY_ADDRESS or "auto")``. With
+    ``jobs`` 1 every worker of the cluster is used.
+    """
+    import os
+
+    from joblib import parallel_config
+
+    check_backend(backend)
+    if backend == "dask":
+        import distributed
+
+        try:
+            distributed.get_client()
+        except ValueError:
+            distributed.Client()  # becomes the default client joblib's dask backend uses
+        return parallel_config(backend="dask", n_jobs=-1 if jobs == 1 else jobs)
+    import ray
+    from ray.util.joblib import register_ray
+
+    if not ray.is_initialized():
+        ray.init(address=os.environ.get("RAY_ADDRESS", "auto"))
+    register_ray()
+    return parallel_config(backend="ray", n_jobs=-1 if jobs == 1 else jobs)
+
+
+def check_parallel(jobs: int, backend: str) -> None:
+    """Fail fast (ValueError, one line) on ``jobs`` < 1 or a backend that cannot be used."""
+    if jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {jobs}")
+    check_backend(backend)
+
+
+def check_backend(backend: str) -> None:
+    """Fail fast (ValueError, one line) if ``backend`` is unknown or its extra is not installed."""
+    import importlib.util
+
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend: unknown backend {backend!r} (use {', '.join(BACKENDS)})")
+    if backend == "dask" and importlib.util.find_spec("distributed") is None:
+        raise ValueError("--backend dask needs Dask: pip install 'clear-study[dask]'")
+    if backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise ValueError("--backend ray needs Ray: pip install 'clear-study[ray]'")
+
+
+def run_sweep(
+    config: SweepConfig,
+    jobs: int = 1,
+    backend: str = "loky",
+    progress: Callable[[int], None] | None = None,
+    on_total: Callable[[int], None] | None = None,
+    algorithms: Sequence[Algorithm] | None = None,
+) -> SweepResult:
+    """Run the whole sweep; the result does not depend on ``jobs`` or ``backend``.
+
+    Every algorithm of a placement runs in lockstep in one engine call per
+    chunk. ``on_total(n)`` is called once with the number of agent-episodes to
+    run and ``progress(k)`` after each chunk with the number just run.
+    ``algorithms`` replaces ``config.algorithms`` (unique names), e.g. to run
+    several CLEAR variants together; results are keyed by their names.
+    """
+    check_parallel(jobs, backend)
+    algorithms = config.parsed_algorithms if algorithms is None else tuple(algorithms)
+    if len({a.name for a in algorithms}) != len(algorithms):
+        raise ValueError("algorithm names must be unique")
+    sizes = chunk_sizes(config.runs, config.chunk_runs)
+    starts = [sum(sizes[:i]) for i in range(len(sizes))]
+    chunks = [_Chunk(p, first, n, algorithms) for p in config.placements for first, n in zip(starts, sizes)]
+    if on_total is not None:
+        on_total(len(algorithms) * config.runs * config.episodes * len(config.placements))
+
+    parts: dict[tuple[tuple[int, int], int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for chunk, returns, given, agreeing in _parallel_results(config, chunks, jobs, backend):
+        parts[(chunk.placement, chunk.first_run)] = (returns, given, agreeing)
+        if progress is not None:
+            progress(returns.size)
+
+    returns_by_cell: dict[tuple[tuple[int, int], str], np.ndarray] = {}
+    C_by_cell: dict[tuple[tuple[int, int], str], float | None] = {}
+    p_star: dict[tuple[int, int], float] = {}
+    p_star_measured: dict[tuple[tuple[int, int], str], float | None] = {}
+    for placement in config.placements:
+        p_star[placement] = sweep_p_star(config, placement)
+        chunk_parts = [parts[(placement, first)] for first in starts]
+        given = sum(part[1] for part in chunk_parts)  # integer counts: exact in any order
+        agreeing = sum(part[2] for part in chunk_parts)
+        for row, a in enumerate(algorithms):
+            returns_by_cell[(placement, a.name)] = np.concatenate([part[0][row] for part in chunk_parts], axis=0)
+            C_by_cell[(placement, a.name)] = p_star[placement] if a.needs_p_star else a.C
+            p_star_measured[(placement, a.name)] = float(agreeing[row] / given[row]) if given[row] else None
+    return SweepResult(config, returns_by_cell, C_by_cell, p_star, p_star_measured)
+
+
+# --- outputs --------------------------------------------------------------------------------
+
+#: Packages whose versions are recorded in every summary.json.
+RECORDED_PACKAGES: tuple[str, ...] = ("numpy", "scipy", "scikit-learn", "matplotlib", "joblib", "clear-study")
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of Python and of :data:`RECORDED_PACKAGES` (``"not installed"`` if absent)."""
+    import importlib.metadata
+    import platform
+
+    versions = {"python": platform.python_version()}
+    for name in RECORDED_PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def curve_key(placement: tuple[int, int], algorithm: str) -> str:
+    """The curves.npz key of one cell: ``"{x}_{y}_{algorithm}"``, e.g. ``"14_0_ps-0.25"``."""
+    return f"{placement[0]}_{placement[1]}_{algorithm}"
+
+
+def figure_name(placement: tuple[int, int]) -> str:
+    """File name of a placement's Fig. 4-style plot: ``fig4_{x}_{y}.png``."""
+    return f"fig4_{placement[0]}_{placement[1]}.png"
+
+
+def _cell_seed(root: int, placement: tuple[int, int], algorithm: str) -> int:
+    import zlib
+
+    ss = np.random.SeedSequence(root, spawn_key=(int(placement[0]), int(placement[1]), zlib.crc32(algorithm.encode())))
+    return int(ss.generate_state(1)[0])
+
+
+def summarise(result: SweepResult, versions: dict[str, str] | None = None) -> dict:
+    """The content of summary.json: config, versions, per-cell AUC stats, per-placement tests.
+
+    ``results`` has one entry per placement × algorithm; ``auc_mean`` is the
+    mean over runs of the trapezoid AUC and ``auc_ci95`` its 95% percentile
+    bootstrap CI (seeded from the sweep seed and the cell). ``placements`` has
+    the one-way ANOVA p across all algorithms and the Tukey HSD p of every pair.
+    """
+    from pipeline.stats import anova_p, auc, bootstrap_mean_ci, tukey_pairs
+
+    config = result.config
+    names = list(config.algorithms)
+    results, placements = [], []
+    for placement in config.placements:
+        aucs = {name: auc(result.returns[(placement, name)]) for name in names}
+        for name in names:
+            lo, hi = bootstrap_mean_ci(aucs[name], _cell_seed(config.seed, placement, name))
+            C = result.C[(placement, name)]
+            results.append(
+                {
+                    "placement": list(placement),
+                    "algorithm": name,
+                    "C": None if C is None else float(C),
+                    "runs": int(aucs[name].size),
+                    "auc_mean": float(aucs[name].mean()),
+                    "auc_ci95": [lo, hi],
+                    "p_star": result.p_star[placement],
+                }
+            )
+        placements.append(
+            {
+                "placement": list(placement),
+                "label": placement_label(placement, config.grid),
+                "p_star": result.p_star[placement],
+                "p_star_measured": {name: result.p_star_measured[(placement, name)] for name in names},
+                "anova_p": anova_p([aucs[n] for n in names]),
+                "tukey_hsd_p": tukey_pairs(aucs),
+            }
+        )
+    return {
+        "config": config.to_dict(),
+        "versions": versions if versions is not None else package_versions(),
+        "curves": "curves.npz: key '{x}_{y}_{algorithm}' -> float64 (runs, episodes) episode returns",
+        "results": results,
+        "placements": placements,
+    }
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """An uncompressed .npz (readable by ``np.load``) with fixed zip timestamps.
+
+    ``np.savez`` stamps each member with the current time, so two identical
+    runs would give different files; this writes the same format byte-for-byte
+    reproducibly.
+    """
+    import io
+    import zipfile
+
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
+        for key in arrays:
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.ascontiguousarray(arrays[key]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            archive.writestr(info, member.getvalue())
+    return buffer.getvalue()
+
+
+def check_writable(out) -> None:
+    """Create ``out`` if needed and prove a file can be written there; ValueError (one line) if not."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
+            pass
+    except OSError as e:
+        raise ValueError(f"--out {os.fspath(out)!r} is not writable: {e.strerror or e}") from None
+
+
+def write_atomic(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same directory and a rename."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def json_bytes(data) -> bytes:
+    """Deterministic, strict (no NaN) pretty JSON."""
+    import json
+
+    return (json.dumps(data, indent=2, allow_nan=False) + "\n").encode()
+
+
+def load_curves(path) -> dict[str, np.ndarray]:
+    """Every array of a curves.npz, by key."""
+    with np.load(path, allow_pickle=False) as npz:
+        return {key: npz[key] for key in npz.files}
+
+
+def write_outputs(result: SweepResult, out, versions: dict[str, str] | None = None) -> dict:
+    """Write summary.json, table1.md, table1.csv, curves.npz and one fig4 PNG per placement.
+
+    Every file is written atomically; summary.json is written last, so its
+    presence means the directory is complete. Returns the summary dict.
+    """
+    from pathlib import Path
+
+    from pipeline.plots import learning_curves_png
+    from pipeline.tables import table1_csv, table1_markdown, table1_rows
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config = result.config
+    summary = summarise(result, versions)
+    curves_path = out / "curves.npz"
+    write_atomic(
+        curves_path,
+        npz_bytes({curve_key(p, a): result.returns[(p, a)] for p in config.placements for a in config.algorithms}),
+    )
+    curves = load_curves(curves_path)  # plots read the saved arrays
+    for placement in config.placements:
+        legend = {
+            (f"ps-pstar (C = p* = {result.p_star[placement]:.3f})" if a == "ps-pstar" else a): curves[curve_key(placement, a)]
+            for a in config.algorithms
+        }
+        title = f"Distractor {placement_label(placement, config.grid)} = {placement}, {config.grid}x{config.grid}"
+        write_atomic(out / figure_name(placement), learning_curves_png(legend, title))
+    rows = table1_rows(summary["results"], config.grid)
+    write_atomic(out / "table1.md", table1_markdown(rows).encode())
+    write_atomic(out / "table1.csv", table1_csv(rows).encode())
+    write_atomic(out / "summary.json", json_bytes(summary))
+    return summary

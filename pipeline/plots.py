@@ -1,0 +1,45 @@
+"""Fig. 4-style learning-curve plots, drawn from saved arrays (matplotlib, Agg).
+
+Plots never run an experiment: they take the ``(n_runs, n_episodes)`` return
+arrays that :mod:`pipeline.experiment` saved in ``curves.npz``. PNGs carry no
+software or date metadata, so the same arrays give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping
+
+import numpy as np
+
+from pipeline.stats import mean_curve_band
+
+
+def learning_curves_png(curves: Mapping[str, np.ndarray], title: str, confidence: float = 0.95) -> bytes:
+    """A PNG (bytes) with one mean curve and CI band per algorithm.
+
+    ``curves`` maps a legend label to returns of shape ``(n_runs, n_episodes)``;
+    the band is the per-episode Student-t ``confidence`` interval of the mean.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.2), dpi=100)
+    ax = fig.subplots()
+    for label, returns in curves.items():
+        returns = np.asarray(returns, dtype=np.float64)
+        mean, low, high = mean_curve_band(returns, confidence)
+        episodes = np.arange(1, mean.size + 1)
+        (line,) = ax.plot(episodes, mean, label=label, linewidth=1.2)
+        ax.fill_between(episodes, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("return (sum of rewards)")
+    ax.set_title(title)
+    ax.legend(loc="upper left", fontsize="small", ncol=2, framealpha=0.85)  # early episodes are low for every learner
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", metadata={"Software": None})
+    return buffer.getvalue()

@@ -1,0 +1,81 @@
+"""``clear-study simulate``: tiny-budget smoke test, determinism, and one-line bad-input exits."""
+
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+
+TINY = ["simulate", "--grid", "5", "--runs", "2", "--episodes", "5", "--placements", "0,0", "--algorithms", "q,clear,ps-0.9"]
+
+
+def _files(directory):
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir())}
+
+
+def test_smoke_writes_every_output(tmp_path, capsys):
+    assert main([*TINY, "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["curves.npz", "fig4_0_0.png", "summary.json", "table1.csv", "table1.md"]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["config"]["grid"] == 5 and summary["config"]["runs"] == 2 and summary["config"]["episodes"] == 5
+    assert set(summary["versions"]) == {"python", "numpy", "scipy", "scikit-learn", "matplotlib", "joblib", "clear-study"}
+    assert [r["algorithm"] for r in summary["results"]] == ["q", "clear", "ps-0.9"]
+    for r in summary["results"]:
+        assert set(r) == {"placement", "algorithm", "C", "runs", "auc_mean", "auc_ci95", "p_star"}
+        assert r["placement"] == [0, 0] and r["runs"] == 2
+        assert r["auc_ci95"][0] <= r["auc_mean"] <= r["auc_ci95"][1]
+    assert [r["C"] for r in summary["results"]] == [None, 0.8, 0.9]
+    (placement,) = summary["placements"]
+    assert set(placement["tukey_hsd_p"]) == {"q vs clear", "q vs ps-0.9", "clear vs ps-0.9"}
+    assert "anova_p" in placement
+    with np.load(tmp_path / "curves.npz") as curves:
+        assert sorted(curves.files) == ["0_0_clear", "0_0_ps-0.9", "0_0_q"]
+        assert curves["0_0_q"].shape == (2, 5)
+        # the AUC in summary.json is the trapezoid of the saved curves
+        q = curves["0_0_q"]
+        assert summary["results"][0]["auc_mean"] == pytest.approx(float(np.mean(q.sum(1) - (q[:, 0] + q[:, -1]) / 2)))
+    table = (tmp_path / "table1.md").read_text().splitlines()
+    assert table[0].startswith("| Distractor | (x, y) | CLEAR | Q | PS-min") and table[2].startswith("| (0, 0) | (0, 0) |")
+    assert (tmp_path / "table1.csv").read_text().startswith("distractor,x,y,CLEAR,Q,PS-min")
+    captured = capsys.readouterr()
+    assert "| (0, 0) |" in captured.out
+    assert "simulate" in captured.err  # the progress bar
+
+
+def test_same_seed_gives_identical_files_and_jobs_do_not_matter(tmp_path):
+    args = [*TINY[:-4], "--placements", "0,0;4,3", "--algorithms", "q,clear,ps-pstar", "--runs", "3"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    assert main([*args, "--out", str(tmp_path / "c"), "--jobs", "2"]) == 0
+    assert _files(tmp_path / "a") == _files(tmp_path / "b") == _files(tmp_path / "c")
+    assert main([*args, "--out", str(tmp_path / "d"), "--seed", "1"]) == 0
+    assert _files(tmp_path / "d")["curves.npz"] != _files(tmp_path / "a")["curves.npz"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--placements", "5,0"], "outside the 5x5 grid"),
+        (["--runs", "0"], "--runs must be at least 1"),
+        (["--algorithms", "q,ps-1.5"], "outside [0, 1]"),
+        (["--algorithms", "q,sarsa"], "unknown algorithm 'sarsa'"),
+        (["--backend", "ray"], "pip install 'clear-study[ray]'"),
+        (["--backend", "spark"], "invalid choice"),
+        (["--jobs", "0"], "--jobs must be at least 1"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):
+    assert main([*TINY, "--out", str(tmp_path / "out"), *extra]) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in err
+    assert not (tmp_path / "out" / "summary.json").exists()
+
+
+def test_unwritable_out_exits_2_before_computing(tmp_path, capsys):
+    (tmp_path / "a-file").write_text("x")
+    assert main([*TINY, "--runs", "100000", "--out", str(tmp_path / "a-file" / "out")]) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "is not writable" in lines[0] and "Traceback" not in err
