@@ -3,8 +3,9 @@
 Every (agent, run) pair is one row of a batch of R = n_agents × runs rows. Each row
 owns a Q table, a feedback table Δ and (for CLEAR) a naive Bayes model; one numpy
 operation per step advances all rows, so there is no Python loop over runs. State is
-O(R × S × A) (about 20 bytes per row, state and action); callers bound memory by passing fewer runs per call and
-``first_run`` to continue the same random streams.
+O(R × S × A): one table line per row and state holding Q, V and Δ (128 bytes for 9
+actions, about 14 bytes per row, state and action); callers bound memory by passing
+fewer runs per call and ``first_run`` to continue the same random streams.
 
 Random stream (shared with :mod:`pipeline.reference`): row (agent, run) draws from
 ``numpy.random.Generator(PCG64(SeedSequence(seed, spawn_key=(run, agent.stream_key))))``,
@@ -25,9 +26,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.special import log_expit, logit
 
-from pipeline.clear import (CLEARConfig, encode_sparse, episode_label, filtered_feedback, log_likelihood_tables,
-                            n_features, prediction_from_jll)
-from pipeline.nb import STAGNATE, BatchedMultinomialNB
+from pipeline.clear import CLEARConfig, encode_sparse, episode_label, log_likelihood_tables, n_features
+from pipeline.nb import CLEAR_CLASSES, FALL, STAGNATE, BatchedMultinomialNB
 from pipeline.policy import feedback_log_probs
 from pipeline.task import ReachTask
 from pipeline.teacher import FEEDBACK_RATE, teacher_feedback, true_feedback
@@ -80,8 +80,7 @@ class AgentSpec:
 
 def agent_stream(seed: int, run: int, agent: AgentSpec) -> np.random.Generator:
     """The random stream of one (agent, run) row; see the module docstring."""
-    return np.random.Generator(np.random.PCG64(
-        np.random.SeedSequence(int(seed), spawn_key=(int(run), agent.stream_key))))
+    return _stream(seed, run, agent.stream_key)
 
 
 @dataclass
@@ -102,79 +101,170 @@ class BatchResult:
 
 
 class _ClearRows:
-    """CLEAR's state for a contiguous slice of rows that share one feature encoding."""
+    """CLEAR's state for the first ``n`` rows of a batch (CLEAR rows come first).
 
-    def __init__(self, rows: slice, configs: list[CLEARConfig], task: ReachTask,
-                 logit_c: np.ndarray) -> None:
-        self.rows = rows
-        n = rows.stop - rows.start
-        self.features = configs[0].features
-        self.model = BatchedMultinomialNB(
-            n, n_features(task.grid, task.n_actions, self.features), np.array([c.alpha for c in configs]))
+    Each row has its own naive Bayes model; rows that share a feature encoding form a
+    contiguous group with one :class:`BatchedMultinomialNB`. The per-step work is done
+    for all CLEAR rows at once from two tables rebuilt once per episode after training:
+    ``by_state`` ``(K, n·S)`` (class prior + log likelihood of the state's features,
+    line i·S + s) and ``by_action`` ``(K, A, n)``.
+    """
+
+    def __init__(self, configs: list[CLEARConfig], task: ReachTask, logit_c: np.ndarray) -> None:
+        n = len(configs)
+        self.groups: list[tuple[slice, str, BatchedMultinomialNB]] = []
+        start = 0
+        while start < n:
+            stop = start
+            while stop < n and configs[stop].features == configs[start].features:
+                stop += 1
+            features = configs[start].features
+            self.groups.append((slice(start, stop), features, BatchedMultinomialNB(
+                stop - start, n_features(task.grid, task.n_actions, features),
+                np.array([c.alpha for c in configs[start:stop]]))))
+            start = stop
         self.keep_untrained = np.array([c.before_training == "keep" for c in configs])
         self.skip_first = np.array([c.first_episode_label == "skip" for c in configs])
-        self.add_scale = np.array([c.add_scale for c in configs])
+        self.add_scale = _same_for_all(np.array([c.add_scale for c in configs]))
+        # add_scale·(1/x) = add_scale/x exactly when add_scale is 0 or a power of two
+        # (scaling by 2^k commutes with rounding; here 1 <= x <= K), saving one operation.
+        mantissa, exponent = np.frexp(self.add_scale)
+        self.scale_by_division = isinstance(self.add_scale, float) and (
+            self.add_scale == 0.0 or (mantissa == 0.5 and -1000 < exponent < 1000))
         self.logit_c = logit_c
+        self.neg_logit_c = -logit_c
         self.finite_c = bool(np.isfinite(logit_c).all())
         observed = np.array([c.initial_r == "observed" for c in configs])
         self.r_max = np.where(observed, -np.inf, 0.0)
         self.r_min = np.where(observed, np.inf, 0.0)
         self.best_pairs = np.zeros((n, task.n_states * task.n_actions), dtype=bool)
+        self.pair_offset = np.arange(n)[:, None] * (task.n_states * task.n_actions)
+        # Each pair's three non-zero features (pipeline.clear.encode_sparse): indices and
+        # values (None: all 1), by pair s·A + a.
+        pair_cells = np.repeat(task.cells, task.n_actions, axis=0)
+        pair_actions = np.tile(np.arange(task.n_actions), task.n_states)
+        self.samples = []
+        for _, features, _ in self.groups:
+            index, value = encode_sparse(pair_cells, pair_actions, task.grid, features)
+            self.samples.append((np.ascontiguousarray(index), None if features == "onehot" else value))
+        n_classes = len(CLEAR_CLASSES)
+        self.by_state = np.empty((n_classes, n * task.n_states))
+        self.by_action = np.empty((n_classes, task.n_actions, n))
+        self.trained = np.zeros(n, dtype=bool)
         self._refresh(task)
 
     def _refresh(self, task: ReachTask) -> None:
-        self.trained = self.model.trained_
+        grid = task.grid
+        by_cell = self.by_state.reshape(self.by_state.shape[0], -1, grid, grid)  # a view: [k, i, x, y]
+        for rows, features, model in self.groups:
+            self.trained[rows] = model.trained_
+            by_x, by_y, by_action = log_likelihood_tables(model, grid, task.n_actions, features)
+            # State x·N + y: by_x[x] + by_y[y] for every (x, y) at once, written class-major.
+            np.add(by_x.transpose(2, 0, 1)[:, :, :, None], by_y.transpose(2, 0, 1)[:, :, None, :],
+                   out=by_cell[:, rows])
+            self.by_action[:, :, rows] = by_action.transpose(2, 1, 0)
         self.any_trained = bool(self.trained.any())
         self.all_trained = bool(self.trained.all())
-        by_x, by_y, by_action = log_likelihood_tables(self.model, task.grid, task.n_actions, self.features)
-        by_state = by_x[:, task.cells[:, 0], :] + by_y[:, task.cells[:, 1], :]  # (n, S, K)
-        # Class-major layouts: (K, n·S) gathered by line i·S + s, and (K, A, n).
-        self.by_state = np.ascontiguousarray(by_state.reshape(-1, by_state.shape[2]).T)
-        self.by_action = np.ascontiguousarray(by_action.transpose(2, 1, 0))
 
-    def log_feedback_weights(self, lines: np.ndarray, delta: np.ndarray) -> np.ndarray:
-        """``(A, n)`` log Pr_c of CLEAR's filtered Δ for every action in each row's state.
+    def log_feedback_weights(self, lines: np.ndarray, delta: np.ndarray, out: np.ndarray) -> None:
+        """Write into ``out`` ``(A, n)`` log Pr_c of CLEAR's filtered Δ for every action.
 
-        ``lines``: ``(n,)`` i·S + s for row i of the group in state s; ``delta``: ``(A, n)``
-        the teacher's Δ for those state-action pairs.
+        ``lines``: ``(n,)`` i·S + s for row i in state s; ``delta``: ``(A, n)`` the teacher's Δ
+        for those state-action pairs. The same operations as
+        :func:`pipeline.clear.prediction_from_jll` and :func:`pipeline.clear.filtered_feedback`.
         """
         if not self.any_trained:
             value = np.where(self.keep_untrained, delta, 0.0)
         else:
             jll = np.take(self.by_state, lines, axis=1)[:, None, :] + self.by_action  # (K, A, n)
-            pred, confidence = prediction_from_jll(jll, axis=0)
-            value = filtered_feedback(delta, pred, confidence, self.add_scale)
+            top = jll.max(axis=0)
+            evidence = np.exp(jll - top).sum(axis=0)  # 1/evidence: predict_proba of pred_s
+            if self.scale_by_division:
+                added = np.divide(self.add_scale, evidence, out=evidence)
+            else:
+                added = self.add_scale * np.divide(1.0, evidence, out=evidence)
+            value = np.where(delta != 0, np.abs(delta), added)
+            fall = jll[FALL] == top  # pred_s ties go to the lowest class: fall, stagnate, rise
+            stagnate = jll[STAGNATE] == top
+            if self.all_trained and self.finite_c:
+                # sign(pred_s)·value·logit C in one product: the sign is ±1 or 0, so the
+                # rounding is that of value·logit C either way.
+                value *= np.where(fall, self.neg_logit_c, np.where(stagnate, 0.0, self.logit_c))
+                log_expit(value, out=out)
+                return
+            value *= np.where(fall, -1.0, np.where(stagnate, 0.0, 1.0))
             if not self.all_trained:
                 value = np.where(self.trained, value, np.where(self.keep_untrained, delta, 0.0))
         if self.finite_c:  # no 0·inf to guard against: feedback_log_probs in one step
-            return log_expit(value * self.logit_c)
-        return feedback_log_probs(value, self.logit_c)
+            log_expit(value * self.logit_c, out=out)
+        else:
+            out[...] = feedback_log_probs(value, self.logit_c)
 
     def end_episode(self, task: ReachTask, episode: int, episodes: int, returns: np.ndarray,
-                    traj_states: np.ndarray, traj_actions: np.ndarray, traj_valid: np.ndarray) -> None:
+                    pairs: np.ndarray, valid: np.ndarray) -> None:
         """Label this episode's pairs, train, then update R_max, R_min and traj_m.
 
-        ``episode`` counts from 1; ``traj_*`` are ``(n, T)``.
+        ``episode`` counts from 1; ``pairs`` ``(n, T)``: s_t·A + a_t; ``valid`` ``(n, T)``:
+        whether step t was taken (False after the goal with ``end_at_goal``).
         """
         label = episode_label(returns, self.r_max, self.r_min, episode, episodes)
         n = returns.shape[0]
-        pair = traj_states * task.n_actions + traj_actions
-        in_best = np.take_along_axis(self.best_pairs, pair, axis=1)
-        include = traj_valid & ~((label == STAGNATE)[:, None] & in_best)
+        best_flat = self.best_pairs.reshape(-1)
+        pair_cells = pairs + self.pair_offset  # (row, pair) in best_flat
+        include = valid & ~((label == STAGNATE)[:, None] & best_flat[pair_cells])
         if episode == 1:
             include &= ~self.skip_first[:, None]
-        index, value = encode_sparse(task.cells[traj_states], traj_actions, task.grid, self.features)
-        self.model.partial_fit_sparse(index, value, np.broadcast_to(label[:, None], pair.shape),
-                                      np.where(include, float(episode * episode), 0.0))
+        weight = np.where(include, float(episode * episode), 0.0)
+        n_classes = self.by_state.shape[0]
+        for (rows, _, model), (sample_feature, sample_value) in zip(self.groups, self.samples):
+            # What partial_fit adds, summed directly: every sample of row i has the label
+            # of i's episode and weight e² (0 if left out). The sums are of integers, so
+            # they are exact whatever the order.
+            m = rows.stop - rows.start
+            row_pairs = pairs[rows]
+            bins = sample_feature[row_pairs]  # (m, T, 3) feature indices
+            bins += ((np.arange(m) * n_classes + label[rows]) * model.n_features)[:, None, None]
+            row_weight = weight[rows]
+            if sample_value is None:  # one-hot: every non-zero feature is 1
+                bin_weight = np.repeat(row_weight, 3)
+            else:
+                bin_weight = (row_weight[:, :, None] * sample_value[row_pairs]).ravel()
+            feature_count = np.bincount(bins.ravel(), bin_weight, minlength=m * n_classes * model.n_features)
+            class_count = np.zeros((m, n_classes))
+            class_count[np.arange(m), label[rows]] = row_weight.sum(axis=1)
+            model.add_counts(class_count, feature_count.reshape(m, n_classes, model.n_features))
         new_best = returns > self.r_max
         if new_best.any():
             self.best_pairs[new_best] = False
-            rows = np.broadcast_to(np.arange(n)[:, None], pair.shape)
-            chosen = new_best[:, None] & traj_valid
-            self.best_pairs[rows[chosen], pair[chosen]] = True
+            best_flat[pair_cells[new_best[:, None] & valid]] = True
         self.r_max = np.where(new_best, returns, self.r_max)
         self.r_min = np.minimum(self.r_min, returns)
         self._refresh(task)
+
+
+def _line_width(n_actions: int) -> int:
+    """Float64 slots per table line: Q (A), V (1) and Δ (A int32 = ⌈A/2⌉ slots), rounded up
+    to whole 64-byte cache lines."""
+    slots = n_actions + 1 + (n_actions + 1) // 2
+    return -(-slots // 8) * 8
+
+
+def _aligned_zeros(shape: tuple[int, int]) -> np.ndarray:
+    """A zeroed C-contiguous float64 array whose first element starts a 64-byte cache line."""
+    size = shape[0] * shape[1]
+    buffer = np.zeros(size + 8)
+    skip = (-buffer.ctypes.data % 64) // 8
+    return buffer[skip:skip + size].reshape(shape)
+
+
+def _stream(seed: int, run: int, stream_key: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(
+        np.random.SeedSequence(int(seed), spawn_key=(int(run), stream_key))))
+
+
+def _same_for_all(values: np.ndarray) -> np.ndarray | float:
+    """A scalar if every row has the same value (cheaper to broadcast, same bits), else the array."""
+    return float(values[0]) if np.all(values == values[0]) else values
 
 
 def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes: int, seed: int,
@@ -188,11 +278,13 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     Each step does, for all rows at once, what :mod:`pipeline.reference` does for one:
     Pr_p from Q and log Pr_c (the formulas of :mod:`pipeline.policy`, with the same
     floating-point operations), inverse-CDF sampling, the transition, the teacher's
-    feedback and the Q update. Tables make a step cheap: log Pr_c(Δ[s, a]) is kept per
-    pair (Policy Shaping rows) and looked up for the new integer Δ where feedback arrived;
-    V[s] = max_a Q[s, a] is kept per state so the bootstrap is one gather, not A; and
-    CLEAR's log likelihood is split into per-state and per-action tables, rebuilt once
-    per episode after training.
+    feedback and the Q update. Work is done only where it changes something: Q-learning
+    rows (C = 0.5, log Pr_c constant) skip Policy Shaping, whose shifts are exact no-ops
+    for them; Policy Shaping rows look log Pr_c(Δ) up in a table of every reachable
+    integer Δ (same bits as computing it); V[s] = max_a Q[s, a] is kept per state, so
+    the Boltzmann shift and the bootstrap are single gathers; CLEAR's log likelihood is
+    split into per-state and per-action tables, rebuilt once per episode after
+    training; feedback counts and returns are summed once per episode.
     """
     agents = list(agents)
     if not agents:
@@ -202,9 +294,9 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     if not 0.0 <= feedback_rate <= 1.0:
         raise ValueError(f"feedback_rate must be in [0, 1], got {feedback_rate}")
 
-    # Rows are grouped by agent: CLEAR agents first (grouped by feature encoding, so each
-    # CLEAR group is one contiguous slice), then Policy Shaping, then Q-learning. Only the
-    # first two need Δ, and only Policy Shaping rows need the log Pr_c table.
+    # Rows are grouped by agent: CLEAR agents first (grouped by feature encoding), then
+    # Policy Shaping, then Q-learning. The first two ("told" rows) use Δ; Q-learning
+    # rows never read it.
     def group(i: int) -> int:
         spec = agents[i]
         if spec.kind == "clear":
@@ -214,155 +306,192 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     n_rows = len(agents) * runs
     row_spec = [agents[i] for i in np.repeat(np.array(order), runs)]
     n_clear = sum(spec.kind == "clear" for spec in row_spec)
-    n_told = n_clear + sum(spec.kind == "ps" for spec in row_spec)  # rows that use feedback
-    ps_rows = slice(n_clear, n_told)
+    n_told = n_clear + sum(spec.kind == "ps" for spec in row_spec)
+    n_ps = n_told - n_clear
 
     S, A, T = task.n_states, task.n_actions, task.n_steps
-    next_state = task.next_state.ravel()
-    reward = task.reward
+    next_state = task.next_state.ravel()  # by pair s·A + a
+    reward_of_pair = task.reward[next_state]  # the reward depends on the cell entered
     teacher = teacher_feedback(task).ravel().astype(np.int32)
     agrees = (teacher_feedback(task) == true_feedback(task)).ravel()
     starts = task.start_states
     goal = task.state_index(task.goal_cell)
 
-    alpha = np.array([a.alpha for a in row_spec])
-    gamma = np.array([a.gamma for a in row_spec])
-    tau = np.array([a.tau for a in row_spec])
-    tau_decay = np.array([a.tau_decay for a in row_spec])
+    alpha = _same_for_all(np.array([a.alpha for a in row_spec]))
+    gamma = _same_for_all(np.array([a.gamma for a in row_spec]))
+    tau = _same_for_all(np.array([a.tau for a in row_spec]))
+    tau_decay = _same_for_all(np.array([a.tau_decay for a in row_spec]))
+    if isinstance(tau, float) != isinstance(tau_decay, float):
+        tau = np.full(n_rows, tau) if isinstance(tau, float) else tau
+        tau_decay = np.full(n_rows, tau_decay) if isinstance(tau_decay, float) else tau_decay
     logit_c = logit(np.array([a.trust for a in row_spec]))
 
-    # Per-row tables of shape (rows·S, A): row r's state s is line r·S + s, so one state's
-    # actions are adjacent in memory (few cache misses per gather). The gathered (rows, A)
-    # slices are transposed to (A, rows) so that reductions over actions run across A
-    # contiguous lines, which numpy does several times faster than many short rows.
-    q = np.zeros((n_rows * S, A))
-    delta = np.zeros((n_told * S, A), dtype=np.int32)
-    log_pc = np.full(((n_told - n_clear) * S, A), float(log_expit(0.0)))
-    v = np.zeros(n_rows * S)
-    q_flat, delta_flat, log_pc_flat = q.reshape(-1), delta.reshape(-1), log_pc.reshape(-1)
-    # log Pr_c relative to its row maximum; Q-learning's columns stay 0 (C = 0.5).
-    lpc_s = np.zeros((A, n_rows))
-    state_base = np.arange(n_rows) * S
-    all_rows = np.arange(n_rows)
-    can_rule_out = bool(np.isinf(logit_c).any())  # only C = 0 or 1 gives Pr_c = 0
-    # log Pr_c(Δ) for every integer Δ a run can reach, per distinct C: a lookup gives the
-    # same bits as evaluating log_expit(Δ·logit C) and is much cheaper.
-    trusts, trust_index = np.unique(logit_c, return_inverse=True)
-    max_delta = episodes * T
-    log_pc_lookup = feedback_log_probs(np.arange(-max_delta, max_delta + 1.0)[None, :], trusts[:, None]).ravel()
-    lookup_base = (trust_index * (2 * max_delta + 1) + max_delta)[ps_rows]
-
-    clear_groups: list[_ClearRows] = []
-    start = 0
-    while start < n_clear:
-        stop = start
-        while stop < n_clear and row_spec[stop].clear.features == row_spec[start].clear.features:
-            stop += 1
-        clear_groups.append(_ClearRows(slice(start, stop), [r.clear for r in row_spec[start:stop]],
-                                       task, logit_c[start:stop]))
-        start = stop
+    # One table line per (row, state), row i's state s on line i·S + s, holding Q(s, ·),
+    # V(s) = max_a Q(s, a) and (as int32) the teacher's Δ(s, ·): one gather of a
+    # cache-aligned line per row and step fetches all three. V is kept exact: it is
+    # rewritten from the state's Q values after each update.
+    width = _line_width(A)
+    table = _aligned_zeros((n_rows * S, width))
+    table_flat = table.reshape(-1)
+    v_flat = table_flat[A:]  # v_flat[line·width] = V of that line
+    delta_offset = 2 * (A + 1)  # Δ(s, a) is int32 number delta_offset + a of the line
+    delta_flat = table.view(np.int32).reshape(-1)[delta_offset:]  # delta_flat[2·line·width + a]
+    row_lines = np.arange(n_rows) * S
+    column_of = np.arange(n_rows)  # row i's entry of action a in an (A, rows) block: a·rows + i
+    can_rule_out = bool(np.isinf(logit_c[:n_told]).any())  # only C = 0 or 1 gives Pr_c = 0
+    if n_ps:
+        # log Pr_c(Δ) for every integer Δ a run can reach, per distinct C of the Policy
+        # Shaping rows: a lookup gives the same bits as evaluating log_expit(Δ·logit C).
+        trusts, trust_index = np.unique(logit_c[n_clear:n_told], return_inverse=True)
+        max_delta = episodes * T
+        log_pc_lookup = feedback_log_probs(np.arange(-max_delta, max_delta + 1.0)[None, :],
+                                           trusts[:, None]).ravel()
+        lookup_base = trust_index * (2 * max_delta + 1) + max_delta
+    clear = _ClearRows([spec.clear for spec in row_spec[:n_clear]], task, logit_c[:n_clear]) if n_clear else None
 
     # Row i of the batch is run first_run + i % runs of its agent.
-    streams = [agent_stream(seed, first_run + i % runs, spec) for i, spec in enumerate(row_spec)]
+    keys = [agents[i].stream_key for i in order]
+    streams = [_stream(seed, first_run + run, key) for key in keys for run in range(runs)]
     draws_per_episode = 1 + 2 * T
-    block = max(1, min(episodes, (1 << 22) // (n_rows * draws_per_episode)))
-    uniforms = np.empty((block, draws_per_episode, n_rows))
+    # Blocks of about 8 MB: fewer first-touch page faults and a cache-friendlier copy
+    # than one large block, at the cost of one more call per row and block.
+    block = max(1, min(episodes, (1 << 20) // (n_rows * draws_per_episode)))
+    drawn = np.empty((n_rows, block * draws_per_episode))  # each row's stream, in order
+    u = np.empty((draws_per_episode, n_rows))  # this episode's draws, draw-major
 
     returns = np.zeros((n_rows, episodes))
     given = np.zeros(n_rows, dtype=np.int64)
     agreeing = np.zeros(n_rows, dtype=np.int64)
-    traj_states = np.zeros((T, n_rows), dtype=np.int64)
+    traj_states = np.zeros((T + 1, n_rows), dtype=np.int64)  # s_0 .. s_T
     traj_actions = np.zeros((T, n_rows), dtype=np.int64)
+    traj_pairs = np.zeros((T, n_rows), dtype=np.int64)  # s_t·A + a_t
+    traj_rewards = np.zeros((T, n_rows))
     traj_valid = np.ones((T, n_rows), dtype=bool)
+    gathered = np.empty((n_rows, width))
+    gathered_v = gathered[:, A]
+    gathered_delta = gathered.view(np.int32)[:n_told, delta_offset:delta_offset + A].T  # (A, told rows)
+    q_s = np.empty((A, n_rows))
+    q_s_flat = q_s.reshape(-1)
+    v_s = np.empty(n_rows)
     log_w = np.empty((A, n_rows))
-    column_max = np.empty(n_rows)
+    below = np.empty((max(A - 1, 0), n_rows), dtype=bool)
+    lpc_s = np.empty((A, n_told))
+    lpc_max = np.empty(n_told)
+    told_max = np.empty(n_told)
+    if n_ps:
+        lookup_index = np.empty((A, n_ps), dtype=np.intp)
+        lpc_ps = np.empty((A, n_ps))
 
     for episode in range(episodes):
         b = episode % block
         if b == 0:
             count = min(block, episodes - episode)
             for i, stream in enumerate(streams):
-                uniforms[:count, :, i] = stream.random((count, draws_per_episode))
-        u = uniforms[b]
-        s = starts[np.minimum((u[0] * starts.size).astype(np.int64), starts.size - 1)]
-        active = np.ones(n_rows, dtype=bool)
-        episode_return = np.zeros(n_rows)
+                stream.random(out=drawn[i, :count * draws_per_episode])
+        np.copyto(u, drawn[:, b * draws_per_episode:(b + 1) * draws_per_episode].T)
+        s = traj_states[0]
+        s[:] = starts[np.minimum((u[0] * starts.size).astype(np.int64), starts.size - 1)]
+        gives = u[2::2] < feedback_rate  # (T, rows): does the teacher speak at step t
+        if task.end_at_goal:
+            active = np.ones(n_rows, dtype=bool)
+        lines = row_lines + s
+        line_starts = lines * width
         for t in range(T):
-            row_state = state_base + s
-            q_s = np.take(q, row_state, axis=0).T.copy()
-            lpc_s[:, ps_rows] = np.take(log_pc, row_state[ps_rows] - n_clear * S, axis=0).T
-            for g in clear_groups:
-                lines = row_state[g.rows] - g.rows.start * S
-                lpc_s[:, g.rows] = g.log_feedback_weights(
-                    lines, np.take(delta, row_state[g.rows], axis=0).T.copy())
-            # Pr_p ∝ Pr_q·Pr_c in log space, each part shifted to a maximum of 0
-            # (policy.policy_shaping_log_weights, operation for operation).
-            np.max(q_s, axis=0, out=column_max)
-            np.subtract(q_s, column_max, out=log_w)
+            np.take(table, lines, axis=0, out=gathered, mode="clip")
+            np.copyto(q_s, gathered[:, :A].T)
+            # Boltzmann: (Q - max Q)/τ, the maximum being V (policy.boltzmann_log_weights).
+            np.subtract(q_s, gathered_v, out=log_w)
             log_w /= tau
-            lpc_max = lpc_s.max(axis=0)
-            if can_rule_out and np.isneginf(lpc_max).any():
-                ruled_out = np.isneginf(lpc_max)
-                lpc_s[:, ruled_out] = 0.0
-                lpc_max[ruled_out] = 0.0
-            lpc_s -= lpc_max
-            log_w += lpc_s
-            np.max(log_w, axis=0, out=column_max)
-            log_w -= column_max
-            # Inverse-CDF sampling (policy.sample_from_log_weights).
+            if n_told:
+                # Pr_p ∝ Pr_q·Pr_c in log space, each part shifted to a maximum of 0
+                # (policy.policy_shaping_log_weights, operation for operation). For
+                # Q-learning rows log Pr_c is the same for every action, so both shifts
+                # leave their log weights unchanged and are skipped.
+                if n_ps:
+                    np.add(gathered_delta[:, n_clear:], lookup_base, out=lookup_index)
+                    np.take(log_pc_lookup, lookup_index, out=lpc_ps, mode="clip")
+                    lpc_s[:, n_clear:] = lpc_ps
+                if clear is not None:
+                    clear.log_feedback_weights(lines[:n_clear], gathered_delta[:, :n_clear], lpc_s[:, :n_clear])
+                np.max(lpc_s, axis=0, out=lpc_max)
+                if can_rule_out and np.isneginf(lpc_max).any():
+                    ruled_out = np.isneginf(lpc_max)
+                    lpc_s[:, ruled_out] = 0.0
+                    lpc_max[ruled_out] = 0.0
+                lpc_s -= lpc_max
+                told_w = log_w[:, :n_told]
+                told_w += lpc_s
+                np.max(told_w, axis=0, out=told_max)
+                told_w -= told_max
+            # Inverse-CDF sampling (policy.sample_from_log_weights). The last cumulative
+            # weight is the total, which always exceeds u·total, so it is not compared.
             cumulative = np.exp(log_w, out=log_w)
             for k in range(1, A):  # = np.cumsum(axis=0), same additions, several times faster
                 np.add(cumulative[k - 1], cumulative[k], out=cumulative[k])
             threshold = u[1 + 2 * t] * cumulative[-1]
-            a = (cumulative <= threshold).sum(axis=0)
+            np.less_equal(cumulative[:-1], threshold, out=below)
+            a = np.add.reduce(below, axis=0, dtype=np.intp, out=traj_actions[t])
 
-            task_sa = s * A + a
-            s_next = next_state[task_sa]
-            r = reward[s_next]
-            cell = row_state * A + a  # flat index of (row, s, a) in the tables
-            # The teacher speaks with probability feedback_rate; Δ and log Pr_c follow.
-            # Rows without feedback add 0 and rewrite the same log Pr_c, which avoids
-            # compressing the batch to the rows that got feedback.
-            give = u[2 + 2 * t] < feedback_rate
+            pair = np.multiply(s, A, out=traj_pairs[t])
+            pair += a
+            s_next = np.take(next_state, pair, out=traj_states[t + 1], mode="clip")
+            r = np.take(reward_of_pair, pair, out=traj_rewards[t], mode="clip")
+            cell = line_starts + a  # Q(s, a) in table_flat
+            # The teacher speaks with probability feedback_rate; Δ follows. Rows without
+            # feedback add 0, which avoids compressing the batch to the rows that got feedback.
+            give = gives[t]
             if task.end_at_goal:
                 give &= active
-            told_cell = cell[:n_told]
-            new_delta = delta_flat[told_cell] + teacher[task_sa[:n_told]] * give[:n_told]
-            delta_flat[told_cell] = new_delta
-            log_pc_flat[told_cell[n_clear:] - n_clear * S * A] = log_pc_lookup[
-                lookup_base + new_delta[n_clear:]]
-            given += give
-            agreeing += give & agrees[task_sa]
+            if n_told:
+                told_cell = cell[:n_told] + line_starts[:n_told]  # Δ(s, a) in delta_flat
+                feedback = np.take(teacher, pair[:n_told], mode="clip")
+                feedback *= give[:n_told]
+                feedback += np.take(delta_flat, told_cell, mode="clip")
+                delta_flat[told_cell] = feedback
             # Q-learning; V[s'] is read before V[s] is rewritten (s' may equal s).
-            bootstrap = v[state_base + s_next]
+            next_lines = row_lines + s_next
+            next_starts = next_lines * width
+            bootstrap = np.take(v_flat, next_starts, mode="clip")
             if task.end_at_goal:
                 terminal = s_next == goal
                 target = np.where(terminal, r, r + gamma * bootstrap)
             else:
-                target = r + gamma * bootstrap
-            q_sa = q_s[a, all_rows]
-            updated = q_sa + alpha * (target - q_sa)
+                bootstrap *= gamma
+                target = np.add(r, bootstrap, out=bootstrap)
+            entry = a * n_rows
+            entry += column_of
+            q_sa = np.take(q_s_flat, entry, mode="clip")
+            target -= q_sa
+            target *= alpha
+            updated = np.add(q_sa, target, out=target)
             if task.end_at_goal:
                 updated = np.where(active, updated, q_sa)
-            q_flat[cell] = updated
-            q_s[a, all_rows] = updated
-            v[row_state] = q_s.max(axis=0)
+            table_flat[cell] = updated
+            q_s_flat[entry] = updated
+            np.max(q_s, axis=0, out=v_s)
+            v_flat[line_starts] = v_s
 
-            traj_states[t] = s
-            traj_actions[t] = a
             if task.end_at_goal:
-                episode_return += np.where(active, r, 0.0)
                 traj_valid[t] = active
-                s = np.where(active, s_next, s)
+                np.copyto(s_next, np.where(active, s_next, s))
                 active &= ~terminal
+                lines = row_lines + s_next
+                line_starts = lines * width
             else:
-                episode_return += r
-                s = s_next
-        returns[:, episode] = episode_return
-        tau *= tau_decay
-        for g in clear_groups:
-            g.end_episode(task, episode + 1, episodes, episode_return[g.rows], traj_states[:, g.rows].T,
-                          traj_actions[:, g.rows].T, traj_valid[:, g.rows].T)
+                lines, line_starts = next_lines, next_starts
+            s = s_next
+        if task.end_at_goal:
+            traj_rewards *= traj_valid  # steps after the goal add nothing (r·0 = 0; rewards are finite)
+        np.add.reduce(traj_rewards, axis=0, out=returns[:, episode], initial=0.0)
+        given += gives.sum(axis=0)
+        agreeing += (gives & agrees[traj_pairs]).sum(axis=0)
+        if isinstance(tau, float):
+            tau *= tau_decay
+        else:
+            tau = tau * tau_decay
+        if clear is not None:
+            clear.end_episode(task, episode + 1, episodes, returns[:n_clear, episode],
+                              traj_pairs[:, :n_clear].T, traj_valid[:, :n_clear].T)
         if progress is not None:
             progress(1)
 
@@ -370,13 +499,14 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     position = {agent: pos for pos, agent in enumerate(order)}  # agent -> its block of rows
     agent_rows = [slice(position[i] * runs, (position[i] + 1) * runs) for i in range(n_agents)]
     classifiers: dict[int, BatchedMultinomialNB] = {}
-    for g in clear_groups:
-        for i, rows in enumerate(agent_rows):
-            if g.rows.start <= rows.start < g.rows.stop:
-                lo = rows.start - g.rows.start
-                classifiers[i] = BatchedMultinomialNB.from_counts(
-                    g.model.class_count_[lo:lo + runs], g.model.feature_count_[lo:lo + runs],
-                    agents[i].clear.alpha)
+    if clear is not None:
+        for rows_g, _, model in clear.groups:
+            for i, rows in enumerate(agent_rows):
+                if rows_g.start <= rows.start < rows_g.stop:
+                    lo = rows.start - rows_g.start
+                    classifiers[i] = BatchedMultinomialNB.from_counts(
+                        model.class_count_[lo:lo + runs], model.feature_count_[lo:lo + runs],
+                        agents[i].clear.alpha)
     out_given = np.stack([given[rows] for rows in agent_rows])
     out_agreeing = np.stack([agreeing[rows] for rows in agent_rows])
     with np.errstate(invalid="ignore", divide="ignore"):

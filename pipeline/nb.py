@@ -66,10 +66,15 @@ class BatchedMultinomialNB:
         with np.errstate(divide="ignore", invalid="ignore"):
             self.class_log_prior_ = np.log(self.class_count_) - np.log(
                 self.class_count_.sum(axis=1, keepdims=True))
-        # (R, F, K): row f of a model holds every class's log probability of feature f,
-        # so a sample's few non-zero features are gathered with one index each.
-        self._feature_log_prob_by_feature = np.ascontiguousarray(
-            self.feature_log_prob_.transpose(0, 2, 1))
+        self._by_feature = None  # built on first use by joint_log_likelihood_sparse
+
+    @property
+    def _feature_log_prob_by_feature(self) -> np.ndarray:
+        """``(R, F, K)``: row f of a model holds every class's log probability of feature f,
+        so a sample's few non-zero features are gathered with one index each."""
+        if self._by_feature is None:
+            self._by_feature = np.ascontiguousarray(self.feature_log_prob_.transpose(0, 2, 1))
+        return self._by_feature
 
     def _batched(self, values: np.ndarray, ndim: int) -> np.ndarray:
         values = np.asarray(values)
@@ -94,6 +99,15 @@ class BatchedMultinomialNB:
         weighted_labels = (y[..., None] == self.classes_) * weight[..., None]
         self.feature_count_ += np.einsum("rnk,rnf->rkf", weighted_labels, X)
         self.class_count_ += weighted_labels.sum(axis=1)
+        self._update()
+        return self
+
+    def add_counts(self, class_count: np.ndarray, feature_count: np.ndarray) -> BatchedMultinomialNB:
+        """Add already summed samples: ``class_count`` ``(R, K)`` and ``feature_count``
+        ``(R, K, F)`` are the weight and weighted feature sums of each model's new samples
+        per class, exactly what :meth:`partial_fit` would add for them."""
+        self.class_count_ += class_count
+        self.feature_count_ += feature_count
         self._update()
         return self
 
