@@ -35,8 +35,12 @@ PAPER_ALGORITHMS: tuple[str, ...] = ("q", "clear", "ps-0.1", "ps-0.25", "ps-0.75
 #: The paper's six distractor placements in Table I's row order, in the paper's N notation.
 PAPER_PLACEMENTS: tuple[str, ...] = ("0,0", "N-1,0", "N-1,N-2", "0,N-1", "N-2,N-1", "N-1,N-1")
 
-#: Runs per engine call. Fixed (not derived from --jobs) so that results do not depend on it.
-CHUNK_RUNS = 25
+#: Runs per engine call. Fixed (not derived from --jobs); results do not depend on it (tested).
+#: 50 runs × 7 learners = 350 rows per call: large enough that numpy's per-call cost per step
+#: (~60 µs) is small beside the element work, and the 15×15 sweep still has 12 chunks
+#: (6 placements × 2) to balance over 2 workers (full sweep, --jobs 2: 25 runs 48.7 s,
+#: 50 runs 23.3 s, 100 runs 25.5 s on 2 cores). Memory per call: 350 × S × 128 bytes.
+CHUNK_RUNS = 50
 
 #: Names accepted by ``--backend``; loky is joblib's default process pool.
 BACKENDS: tuple[str, ...] = ("loky", "dask", "ray")
