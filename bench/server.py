@@ -3,9 +3,33 @@ and the cold render time of the study's four clips.
 
 One server process (`clear-study serve`, SQLite in a temp DATA_DIR, placeholder
 videos) on loopback; simulated participants (tests/participants.py, the requests
-the page makes) each take a complete session over one pooled httpx.AsyncClient.
+the page makes) each take a complete session, split over client processes.
 
-    .venv/bin/python bench/server.py                    # 50 and 200 concurrent, then the cold render
+Two modes for each concurrency:
+- paced: each participant waits between an acknowledged label and its next one,
+  as a real participant watches the next segment; the pause is chosen so that the
+  participants together offer ``--offered`` labels/s (default 1,000). This is the
+  figure for the target "1,000 labels/s with p99 <= 50 ms at 200 participants".
+- closed loop: every participant sends its next label as soon as the last one is
+  acknowledged (no pause): the saturation throughput. Its latency is queueing by
+  construction (Little's law: latency ~ concurrency / throughput).
+
+Each figure is given twice: over the whole run ("all": includes the arrival of the crowd,
+when every participant creates its session at once, and the tail, when the last ones
+finish), and over the steady part ("steady"): from the moment all ``concurrency``
+participants are in a session to the moment the first one has no session left, i.e.
+while exactly that many participants are active. Labels/s steady = labels acknowledged
+in that window / its length; the latency percentiles are of those labels.
+
+Besides labels/s and latency, each row gives the server's CPU time per request
+(user + system of the server process / all requests it answered in the run), the
+clients' CPU per request, and the 1-minute load average at the end of the run: client
+and server share the machine's cores, so these say where the time went.
+
+The default client is tests/participants.py's KeepAliveClient (one HTTP/1.1 connection
+per participant, the same requests as httpx); ``--client httpx`` uses httpx.AsyncClient.
+
+    .venv/bin/python bench/server.py                    # 50 and 200, paced and closed loop, then the cold render
     .venv/bin/python bench/server.py --concurrency 200 --rounds 3 --no-render
 """
 
@@ -13,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import platform
 import secrets
 import sys
@@ -26,8 +51,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the shared helpe
 
 import numpy as np  # noqa: E402
 
+from pipeline.study import load_study  # noqa: E402
 from tests.live_server import LiveServer  # noqa: E402
 from tests.participants import run_crowd  # noqa: E402
+
+#: labels per session of the default study (12 for the paper's)
+N_ACTIONS = len(load_study().labelled_actions())
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -40,6 +69,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="SQLite synchronous setting of the server (default NORMAL)")
     parser.add_argument("--client-processes", type=int, default=2,
                         help="processes the simulated participants are split over (default 2)")
+    parser.add_argument("--offered", type=float, default=1000.0,
+                        help="labels/s the paced participants offer together (default 1000)")
+    parser.add_argument("--client", choices=["keep-alive", "httpx"], default="keep-alive",
+                        help="HTTP client of the simulated participants (default keep-alive)")
+    parser.add_argument("--modes", nargs="+", choices=["paced", "closed"], default=["paced", "closed"],
+                        help="which modes to run (default both)")
     parser.add_argument("--no-render", action="store_true", help="skip the cold render timing")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -51,19 +86,24 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def prepare(data_dir: Path) -> None:
     """Placeholder clips so the server starts without rendering."""
     from app.media import write_placeholder_media
-    from pipeline.study import load_study
 
     write_placeholder_media(load_study(), data_dir / "media")
 
 
-def client_share(base_url: str, concurrency: int, sessions: int, seed: int, prefix: str) -> dict:
-    """One client process: ``sessions`` sessions, ``concurrency`` at a time, over one AsyncClient."""
-    started = time.time()
-    runs = asyncio.run(run_crowd(base_url, sessions, concurrency=concurrency, seed=seed, worker_prefix=prefix))
+def client_share(base_url: str, concurrency: int, sessions: int, seed: int, prefix: str, pause_s: float,
+                 keep_alive: bool, arrival_s: float) -> dict:
+    """One client process: ``sessions`` sessions, ``concurrency`` at a time."""
+    started, cpu_started = time.time(), time.process_time()
+    runs = asyncio.run(run_crowd(base_url, sessions, concurrency=concurrency, seed=seed, worker_prefix=prefix,
+                                 pause_s=pause_s, keep_alive_client=keep_alive, arrival_s=arrival_s))
     return {
         "started": started,
         "finished": time.time(),
+        "cpu_s": time.process_time() - cpu_started,
+        "requests": sum(len(ms) for r in runs for ms in r.latencies_ms.values()) + sum(len(r.errors) for r in runs),
         "puts_ms": [ms for r in runs for ms in r.latencies_ms.get("label", [])],
+        "acks_at": [t for r in runs for t in r.label_acks_at],
+        "full_window": full_concurrency_window(runs, concurrency),
         "labels": sum(len(r.acknowledged) for r in runs),
         "sessions": len(runs),
         "completed": sum(r.completed for r in runs),
@@ -72,22 +112,51 @@ def client_share(base_url: str, concurrency: int, sessions: int, seed: int, pref
     }
 
 
-def measure_crowd(base_url: str, concurrency: int, rounds: int, seed: int, client_processes: int) -> dict:
+def full_concurrency_window(runs, concurrency: int) -> tuple[float, float]:
+    """(first, last) wall-clock time at which ``concurrency`` sessions were running at once.
+
+    A participant slot starts its next session right after the last one ends, so the count
+    dips for microseconds between sessions; those dips are inside the window.
+    """
+    edges = sorted([(r.started_at, 1) for r in runs] + [(r.finished_at, -1) for r in runs])
+    running, first, last = 0, None, None
+    for t, step in edges:
+        if running == concurrency and step == -1:
+            last = t
+        running += step
+        if running == concurrency and first is None:
+            first = t
+    return (first, last) if first is not None and last is not None else (float("nan"), float("nan"))
+
+
+def measure_crowd(server: LiveServer, concurrency: int, rounds: int, seed: int, client_processes: int,
+                  pause_s: float = 0.0, keep_alive: bool = True) -> dict:
     """``concurrency`` participants at once, split over ``client_processes`` processes.
 
-    The clients run in their own processes because one httpx.AsyncClient costs
-    more CPU per request than the server does (measured ~1.5 ms vs ~1.3 ms per label
-    PUT on the shared machine), so a single client process would measure itself.
+    The clients run in their own processes, apart from the server's: even the
+    KeepAliveClient costs 0.1-0.3 ms CPU per request (httpx.AsyncClient ~2.6 ms, more
+    than the server's ~1 ms), and the benchmark must not measure its own client.
     """
     k = min(client_processes, concurrency)
     shares = [concurrency // k + (i < concurrency % k) for i in range(k)]
     with ProcessPoolExecutor(max_workers=k) as pool:
-        futures = [pool.submit(client_share, base_url, share, share * rounds, seed, f"BENCH{concurrency}C{i}P")
-                   for i, share in enumerate(shares)]
+        tag = f"BENCH{concurrency}{'P' if pause_s else 'C'}"
+        pool.submit(time.sleep, 0).result()  # start the worker processes before the clock and CPU meter
+        server_cpu_started = server.cpu_seconds()
+        # paced participants arrive over one session length (see run_crowd's arrival_s)
+        arrival_s = pause_s * N_ACTIONS
+        futures = [pool.submit(client_share, server.url, share, share * rounds, seed + i, f"{tag}{i}P", pause_s,
+                               keep_alive, arrival_s) for i, share in enumerate(shares)]
         parts = [f.result() for f in futures]
+        server_cpu = server.cpu_seconds() - server_cpu_started
     seconds = max(p["finished"] for p in parts) - min(p["started"] for p in parts)
     puts = [ms for p in parts for ms in p["puts_ms"]]
     labels = sum(p["labels"] for p in parts)
+    # steady: while every process had all its participants in a session
+    window_start = max(p["full_window"][0] for p in parts)
+    window_end = min(p["full_window"][1] for p in parts)
+    steady = [ms for p in parts for ms, t in zip(p["puts_ms"], p["acks_at"]) if window_start <= t <= window_end]
+    window_s = window_end - window_start
     return {
         "concurrency": concurrency,
         "sessions": sum(p["sessions"] for p in parts),
@@ -97,6 +166,14 @@ def measure_crowd(base_url: str, concurrency: int, rounds: int, seed: int, clien
         "labels_per_s": labels / seconds,
         "p50_ms": float(np.percentile(puts, 50)) if puts else float("nan"),
         "p99_ms": float(np.percentile(puts, 99)) if puts else float("nan"),
+        "steady_s": window_s,
+        "steady_labels_per_s": len(steady) / window_s if window_s > 0 else float("nan"),
+        "steady_p50_ms": float(np.percentile(steady, 50)) if steady else float("nan"),
+        "steady_p99_ms": float(np.percentile(steady, 99)) if steady else float("nan"),
+        "requests": sum(p["requests"] for p in parts),
+        "server_cpu_ms": 1000.0 * server_cpu / max(sum(p["requests"] for p in parts), 1),
+        "client_cpu_ms": 1000.0 * sum(p["cpu_s"] for p in parts) / max(sum(p["requests"] for p in parts), 1),
+        "load_average": os.getloadavg()[0],
         "errors": sum(p["errors"] for p in parts),
         "error_kinds": sorted({e for p in parts for e in p["error_kinds"]}),
     }
@@ -108,7 +185,6 @@ def cold_render_seconds(tmp_dir: Path) -> float | str:
         from app.rendering import ensure_rendered
     except ImportError as e:
         return f"rendering not available ({e})"
-    from pipeline.study import load_study
 
     started = time.perf_counter()
     ensure_rendered(load_study(), tmp_dir / "cold-render", progress=False)
@@ -119,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     print(f"# bench/server.py  python {platform.python_version()}  fastapi {version('fastapi')}  "
           f"uvicorn {version('uvicorn')}  sqlalchemy {version('sqlalchemy')}  sqlite synchronous={args.synchronous}  "
-          f"client processes {args.client_processes}  rounds {args.rounds}")
+          f"client {args.client} x {args.client_processes} processes  rounds {args.rounds}")
     with tempfile.TemporaryDirectory(prefix="clear-study-bench-") as tmp:
         tmp_dir = Path(tmp)
         prepare(tmp_dir / "data")
@@ -128,11 +204,21 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("DATABASE_URL", "MEDIA_DIR", "STUDY_FILE"):
             env[name] = ""
         with LiveServer(tmp_dir / "server.log", env) as server:
-            print("concurrency  sessions  labels  labels/s  label PUT p50 ms  p99 ms  errors")
+            print("                                          |        all run        |          steady           |"
+                  "        |  CPU ms/request  |")
+            print("mode          concurrency sessions labels | labels/s  p50 ms  p99 ms |   s  labels/s p50 ms p99 ms |"
+                  " errors | server  clients | load avg")
             for concurrency in args.concurrency:
-                f = measure_crowd(server.url, concurrency, args.rounds, args.seed, args.client_processes)
-                print(f"{f['concurrency']:>11}  {f['sessions']:>8}  {f['labels']:>6}  {f['labels_per_s']:>8.0f}  "
-                      f"{f['p50_ms']:>16.1f}  {f['p99_ms']:>6.1f}  {f['errors']:>6}", flush=True)
+                pauses = {"paced": concurrency / args.offered, "closed": 0.0}
+                for pause_s in (pauses[mode] for mode in args.modes):
+                    mode = f"paced {pause_s * 1000:.0f} ms" if pause_s else "closed loop"
+                    f = measure_crowd(server, concurrency, args.rounds, args.seed, args.client_processes, pause_s,
+                                      keep_alive=args.client == "keep-alive")
+                    print(f"{mode:<13} {f['concurrency']:>11} {f['sessions']:>8} {f['labels']:>6} | "
+                          f"{f['labels_per_s']:>8.0f} {f['p50_ms']:>7.1f} {f['p99_ms']:>7.1f} | "
+                          f"{f['steady_s']:>3.0f} {f['steady_labels_per_s']:>9.0f} {f['steady_p50_ms']:>6.1f} "
+                          f"{f['steady_p99_ms']:>6.1f} | {f['errors']:>6} | {f['server_cpu_ms']:>6.2f} "
+                          f"{f['client_cpu_ms']:>8.2f} | {f['load_average']:>8.1f}", flush=True)
                 if f["error_kinds"]:
                     print(f"             errors: {'; '.join(f['error_kinds'][:5])}", flush=True)
         if not args.no_render:

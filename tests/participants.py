@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import random
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
+from urllib.parse import urlsplit
 
 import httpx
 import sqlalchemy as sa
@@ -39,13 +41,130 @@ class ServerGone(RuntimeError):
     """The server did not answer before the retry deadline."""
 
 
+class ConnectionLost(ConnectionError):
+    """KeepAliveClient: the connection failed or timed out before a whole response arrived."""
+
+
+@dataclass
+class Response:
+    """What KeepAliveClient returns: the part of httpx.Response that the participants use."""
+
+    status_code: int
+    content: bytes
+
+    @property
+    def is_success(self) -> bool:
+        return 200 <= self.status_code < 300
+
+    def json(self):
+        return json.loads(self.content)
+
+
+class KeepAliveClient:
+    """One persistent HTTP/1.1 connection, one request at a time, as a browser tab uses it.
+
+    Sends the requests httpx sends (method, path, Host, Content-Type, Content-Length, the
+    same compact JSON body and extra headers), at a fraction of httpx's CPU per request:
+    on the 2-core benchmark machine the client shares the cores with the server, so a
+    heavy client measures itself (bench/server.py reports the client's CPU too).
+    Only what the study server answers is supported: Content-Length or chunked bodies.
+    """
+
+    def __init__(self, base_url: str, *, timeout_s: float = 30.0) -> None:
+        parts = urlsplit(base_url)
+        if parts.scheme != "http" or not parts.hostname:
+            raise ValueError(f"KeepAliveClient speaks plain http://host:port only, not {base_url!r}")
+        self.host, self.port = parts.hostname, parts.port or 80
+        self.host_header = parts.netloc
+        self.timeout_s = timeout_s
+        self._reader: asyncio.StreamReader | None = None
+        self._writer: asyncio.StreamWriter | None = None
+
+    async def request(self, method: str, url: str, *, json: object = None,
+                      headers: dict[str, str] | None = None) -> Response:
+        lines = [f"{method} {url} HTTP/1.1", f"Host: {self.host_header}", "Accept: */*",
+                 "User-Agent: clear-study-participant"]
+        body = b""
+        if json is not None:
+            body = _json_body(json)
+            lines.append("Content-Type: application/json")
+        if body or method in ("POST", "PUT", "PATCH"):
+            lines.append(f"Content-Length: {len(body)}")
+        for name, value in (headers or {}).items():
+            lines.append(f"{name}: {value}")
+        message = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + body
+        reused = self._writer is not None
+        try:
+            async with asyncio.timeout(self.timeout_s):
+                try:
+                    return await self._exchange(message)
+                except (OSError, asyncio.IncompleteReadError) as e:
+                    # A kept-alive connection the server closed while idle: once more on a new one.
+                    stale = isinstance(e, (ConnectionResetError, BrokenPipeError)) or (
+                        isinstance(e, asyncio.IncompleteReadError) and not e.partial)
+                    if not (reused and stale):
+                        raise
+                    self.close()
+                    return await self._exchange(message)
+        except (OSError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, ValueError, TimeoutError) as e:
+            self.close()
+            raise ConnectionLost(f"{method} {url}: {type(e).__name__}: {e}") from e
+
+    async def _exchange(self, message: bytes) -> Response:
+        if self._writer is None:
+            self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
+        self._writer.write(message)
+        head = await self._reader.readuntil(b"\r\n\r\n")
+        status_line, *header_lines = head[:-4].decode("latin-1").split("\r\n")
+        status = int(status_line.split(" ", 2)[1])
+        length, chunked, close = 0, False, False
+        for line in header_lines:
+            name, _, value = line.partition(":")
+            name, value = name.strip().lower(), value.strip().lower()
+            if name == "content-length":
+                length = int(value)
+            elif name == "transfer-encoding":
+                chunked = "chunked" in value
+            elif name == "connection":
+                close = value == "close"
+        if chunked:
+            content = b""
+            while size := int((await self._reader.readuntil(b"\r\n")).split(b";")[0], 16):
+                content += (await self._reader.readexactly(size + 2))[:-2]
+            await self._reader.readuntil(b"\r\n")
+        else:
+            content = await self._reader.readexactly(length)
+        if close:
+            self.close()
+        return Response(status, content)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+        self._reader = self._writer = None
+
+    async def __aenter__(self) -> "KeepAliveClient":
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _json_body(obj: object) -> bytes:
+    """The body httpx sends for ``json=obj``."""
+    return json.dumps(obj, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
 @dataclass
 class SessionRun:
     """What one simulated participant did and saw.
 
     ``acknowledged`` maps (clip, step) to the label the server confirmed last;
     ``latencies_ms`` maps an operation name ("study", "session", "label",
-    "complete") to the durations of its successful requests in milliseconds.
+    "complete") to the durations of its successful requests in milliseconds;
+    ``label_acks_at`` holds the wall-clock time (time.time(), s) of each acknowledged
+    label PUT, in the order of ``latencies_ms["label"]``; ``started_at`` and
+    ``finished_at`` bound the session (wall clock, s).
     """
 
     worker_id: str
@@ -56,6 +175,9 @@ class SessionRun:
     errors: list[str] = field(default_factory=list)
     completed: bool = False
     completion_code: str | None = None
+    label_acks_at: list[float] = field(default_factory=list)
+    started_at: float = field(default_factory=time.time)
+    finished_at: float | None = None
 
 
 def session_body(worker_id: str, *, platform: str = "synthetic") -> dict:
@@ -70,8 +192,8 @@ def session_body(worker_id: str, *, platform: str = "synthetic") -> dict:
     }
 
 
-async def _request(client: httpx.AsyncClient, run: SessionRun, op: str, method: str, url: str,
-                   *, retry_until: float | None, **kwargs) -> httpx.Response | None:
+async def _request(client: httpx.AsyncClient | KeepAliveClient, run: SessionRun, op: str, method: str, url: str,
+                   *, retry_until: float | None, **kwargs) -> httpx.Response | Response | None:
     """One request; retried on connection loss and 5xx until ``retry_until`` (a monotonic time).
 
     Returns the response (any status below 500), or None after a failure that is
@@ -82,12 +204,14 @@ async def _request(client: httpx.AsyncClient, run: SessionRun, op: str, method: 
         started = time.perf_counter()
         try:
             response = await client.request(method, url, **kwargs)
-        except (httpx.TransportError, httpx.TimeoutException) as e:
+        except (httpx.TransportError, httpx.TimeoutException, ConnectionLost) as e:
             failure = f"{op}: {type(e).__name__}"
         else:
             if response.status_code not in RETRYABLE_STATUS:
                 if response.is_success:
                     run.latencies_ms[op].append((time.perf_counter() - started) * 1000.0)
+                    if op == "label":
+                        run.label_acks_at.append(time.time())
                 return response
             failure = f"{op}: HTTP {response.status_code}"
         run.errors.append(failure)
@@ -99,7 +223,7 @@ async def _request(client: httpx.AsyncClient, run: SessionRun, op: str, method: 
         delay = min(delay * 2, 1.0)
 
 
-async def _start(client: httpx.AsyncClient, run: SessionRun, platform: str,
+async def _start(client: httpx.AsyncClient | KeepAliveClient, run: SessionRun, platform: str,
                  retry_until: float | None) -> dict | None:
     response = await _request(client, run, "session", "POST", "/api/sessions",
                               json=session_body(run.worker_id, platform=platform), retry_until=retry_until)
@@ -112,15 +236,21 @@ async def _start(client: httpx.AsyncClient, run: SessionRun, platform: str,
     return body
 
 
-async def take_session(client: httpx.AsyncClient, worker_id: str, *, seed: int, platform: str = "synthetic",
-                       retry_until: float | None = None) -> SessionRun:
+async def take_session(client: httpx.AsyncClient | KeepAliveClient, worker_id: str, *, seed: int, platform: str = "synthetic",
+                       retry_until: float | None = None, pause_s: float = 0.0) -> SessionRun:
     """Run one participant from the study page to the completion code.
 
-    ``client`` has the server's base URL. Labels are drawn from a
+    ``client`` (httpx.AsyncClient or KeepAliveClient) has the server's base URL. Labels are drawn from a
     ``random.Random`` seeded by ``seed`` and ``worker_id``. Without
     ``retry_until`` a failed request ends the session (counted in ``errors``).
+    ``pause_s`` is the mean time between one acknowledged label and the next request,
+    as a real participant watches the next segment (0: back to back). Each pause is
+    drawn uniformly from 0.5-1.5 x ``pause_s`` (from its own seeded generator, so the
+    labels are those of an unpaced run): real participants do not answer in lockstep,
+    and a crowd that did would offer its labels in bursts of the whole crowd at once.
     """
     rng = random.Random(f"{seed}:{worker_id}")
+    pauses = random.Random(f"{seed}:{worker_id}:pauses")
     run = SessionRun(worker_id=worker_id)
     response = await _request(client, run, "study", "GET", "/api/study", retry_until=retry_until)
     if response is None or not response.is_success:
@@ -153,6 +283,8 @@ async def take_session(client: httpx.AsyncClient, worker_id: str, *, seed: int, 
                 run.errors.append(f"label: HTTP {response.status_code}")
                 return run
             run.acknowledged[(clip, step)] = label
+            if pause_s:
+                await asyncio.sleep(pause_s * pauses.uniform(0.5, 1.5))
     response = await _request(client, run, "complete", "POST", "/api/complete",
                               headers={"X-Session-Token": run.token}, retry_until=retry_until)
     if response is not None and response.is_success:
@@ -166,11 +298,22 @@ async def take_session(client: httpx.AsyncClient, worker_id: str, *, seed: int, 
 async def run_crowd(base_url: str, n_participants: int, *, concurrency: int, seed: int,
                     platform: str = "synthetic", retry_until: float | None = None,
                     timeout_s: float = 30.0, worker_prefix: str = "LOAD",
-                    transport: httpx.AsyncBaseTransport | None = None) -> list[SessionRun]:
+                    transport: httpx.AsyncBaseTransport | None = None, pause_s: float = 0.0,
+                    keep_alive_client: bool = False, arrival_s: float = 0.0) -> list[SessionRun]:
     """``n_participants`` sessions, at most ``concurrency`` at a time.
 
     ``transport`` (e.g. ``httpx.ASGITransport(app=app)``) replaces the network for an
     in-process app; ``base_url`` then only names it.
+
+    ``keep_alive_client``: each concurrent participant slot gets its own KeepAliveClient
+    (one connection, like a browser tab) instead of sharing httpx clients; same requests,
+    much less client CPU (for benchmarks on a machine the server shares).
+
+    ``arrival_s``: each of the ``concurrency`` participant slots starts its first session
+    at a seeded uniform time in [0, arrival_s) instead of all at once. A crowd that is
+    ``concurrency`` strong in its steady state has arrived over about one session length;
+    had it arrived in one instant, its sessions would start (and end, and start again)
+    in bursts, which is a property of the benchmark, not of a crowd.
 
     The participants share a few pooled clients of CONNECTIONS_PER_CLIENT
     connections each: httpx's pool does work proportional to its size on every
@@ -182,28 +325,40 @@ async def run_crowd(base_url: str, n_participants: int, *, concurrency: int, see
         queue.put_nowait(i)
     runs: list[SessionRun] = []
 
-    async def participant_loop(client: httpx.AsyncClient) -> None:
+    async def participant_loop(client: httpx.AsyncClient | KeepAliveClient, slot: int) -> None:
+        if arrival_s:
+            await asyncio.sleep(random.Random(f"{seed}:slot{slot}").uniform(0.0, arrival_s))
         while True:
             try:
                 i = queue.get_nowait()
             except asyncio.QueueEmpty:
                 return
             worker_id = f"{worker_prefix}{seed}X{i:06d}"
+            started_at = time.time()
             try:
-                runs.append(await take_session(client, worker_id, seed=seed, platform=platform,
-                                               retry_until=retry_until))
+                run = await take_session(client, worker_id, seed=seed, platform=platform,
+                                         retry_until=retry_until, pause_s=pause_s)
             except ServerGone as e:
-                gone = SessionRun(worker_id=worker_id)
-                gone.errors.append(str(e))
-                runs.append(gone)
+                run = SessionRun(worker_id=worker_id)
+                run.errors.append(str(e))
+            run.started_at, run.finished_at = started_at, time.time()
+            runs.append(run)
 
+    if keep_alive_client:
+        if transport is not None:
+            raise ValueError("keep_alive_client speaks to a real server; it takes no transport")
+        async with contextlib.AsyncExitStack() as stack:
+            clients = [await stack.enter_async_context(KeepAliveClient(base_url, timeout_s=timeout_s))
+                       for _ in range(concurrency)]
+            await asyncio.gather(*(participant_loop(client, k) for k, client in enumerate(clients)))
+        return runs
     n_clients = -(-concurrency // CONNECTIONS_PER_CLIENT)
     limits = httpx.Limits(max_connections=CONNECTIONS_PER_CLIENT, max_keepalive_connections=CONNECTIONS_PER_CLIENT)
     async with contextlib.AsyncExitStack() as stack:
         clients = [await stack.enter_async_context(httpx.AsyncClient(base_url=base_url, limits=limits,
                                                                      timeout=timeout_s, transport=transport))
                    for _ in range(n_clients)]
-        await asyncio.gather(*(participant_loop(clients[k % n_clients]) for k in range(concurrency)))
+        await asyncio.gather(*(participant_loop(clients[k % n_clients], k) for k in range(concurrency)))
     return runs
 
 

@@ -9,8 +9,10 @@ sleeps in 1-100 ms steps and would dominate the latency tail.
 
 from __future__ import annotations
 
+import sqlite3
 import threading
-from collections.abc import Iterator
+import weakref
+from collections.abc import AsyncIterator, Iterator
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Annotated
@@ -18,6 +20,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.concurrency import run_in_threadpool
 
 MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
 
@@ -27,6 +30,8 @@ _WRITE_LOCKS: dict[int, threading.Lock] = {}
 #: PostgreSQL's are shared with other workers and the server's max_connections.
 SQLITE_POOL = (16, 240)
 POSTGRES_POOL = (10, 20)
+#: the ``synchronous`` setting each SQLite engine's connections get (for open_sqlite_connection)
+_SQLITE_SYNCHRONOUS: weakref.WeakKeyDictionary[Engine, str] = weakref.WeakKeyDictionary()
 
 
 def pool_capacity(engine: Engine) -> int:
@@ -36,6 +41,12 @@ def pool_capacity(engine: Engine) -> int:
     so that whatever built the engine, the answer is the pool's real capacity.
     """
     return engine.pool.size() + max(getattr(engine.pool, "_max_overflow", 0), 0)
+
+
+def is_sqlite_file(engine: Engine) -> bool:
+    """A SQLite database in a file (not in memory), where the label writer runs."""
+    return (engine.dialect.name == "sqlite" and engine.url.database not in (None, "", ":memory:")
+            and not engine.url.query)  # URI filenames and other driver options: the pool's path only
 
 
 def make_engine(url: str, *, sqlite_synchronous: str = "NORMAL") -> Engine:
@@ -50,16 +61,39 @@ def make_engine(url: str, *, sqlite_synchronous: str = "NORMAL") -> Engine:
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_connection, _record) -> None:
-            cursor = dbapi_connection.cursor()
-            cursor.execute("PRAGMA journal_mode=WAL")
-            cursor.execute(f"PRAGMA synchronous={sqlite_synchronous}")
-            cursor.execute("PRAGMA busy_timeout=30000")
-            cursor.execute("PRAGMA foreign_keys=ON")
-            cursor.close()
+            _apply_sqlite_pragmas(dbapi_connection, sqlite_synchronous, busy_timeout_ms=30000)
 
         _WRITE_LOCKS[id(engine)] = threading.Lock()
+        _SQLITE_SYNCHRONOUS[engine] = sqlite_synchronous
         return engine
     return create_engine(url, pool_size=POSTGRES_POOL[0], max_overflow=POSTGRES_POOL[1], pool_pre_ping=True)
+
+
+def _apply_sqlite_pragmas(dbapi_connection, synchronous: str, *, busy_timeout_ms: int) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA journal_mode=WAL")
+    cursor.execute(f"PRAGMA synchronous={synchronous}")
+    cursor.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
+    cursor.execute("PRAGMA foreign_keys=ON")
+    cursor.close()
+
+
+def open_sqlite_connection(engine: Engine, *, busy_timeout_ms: int = 30000) -> sqlite3.Connection:
+    """A sqlite3 connection of its own to ``engine``'s file, outside its pool, in autocommit mode.
+
+    Same pragmas as the pool's connections (``synchronous`` as make_engine set it; FULL
+    for an engine it did not make). Outside the pool so that a connection kept open for
+    good never takes one from requests (DatabaseSlotsMiddleware counts on the pool's capacity).
+    """
+    connection = sqlite3.connect(engine.url.database, timeout=busy_timeout_ms / 1000, check_same_thread=False,
+                                 isolation_level=None)
+    _apply_sqlite_pragmas(connection, _SQLITE_SYNCHRONOUS.get(engine, "FULL"), busy_timeout_ms=busy_timeout_ms)
+    return connection
+
+
+def write_lock(engine: Engine) -> threading.Lock | None:
+    """This process's SQLite writer lock for ``engine`` (None for other databases)."""
+    return _WRITE_LOCKS.get(id(engine))
 
 
 @contextmanager
@@ -68,7 +102,7 @@ def write_transaction(db: Session) -> Iterator[Session]:
 
     On SQLite the block holds this process's writer lock, so it should be short.
     """
-    lock = _WRITE_LOCKS.get(id(db.get_bind()))
+    lock = write_lock(db.get_bind())
     # Check out the connection before taking the lock: every path takes them in the
     # order connection -> lock, so a thread holding the lock never waits for the pool
     # while pool-holding threads wait for the lock (a deadlock seen at 200 clients).
@@ -133,9 +167,23 @@ def ensure_sqlite_directory(url: str) -> None:
         Path(url[len(prefix):]).parent.mkdir(parents=True, exist_ok=True)
 
 
-def get_db(request: Request) -> Iterator[Session]:
-    with request.app.state.sessionmaker() as session:
+async def get_db(request: Request) -> AsyncIterator[Session]:
+    """The request's Session, made on the event loop (it connects only when first used).
+
+    Async so that making and closing it costs no threadpool hop: each hop waits for one
+    of the few worker threads and for the GIL, which the busy event loop holds (measured:
+    POST /api/sessions p50 ~400 ms at 200 paced participants with a sync generator here).
+    Closing returns the connection to the pool with a rollback: instant on SQLite; on
+    other databases a network round trip, so it stays in a worker thread there.
+    """
+    session = request.app.state.sessionmaker()
+    try:
         yield session
+    finally:
+        if session.get_bind().dialect.name == "sqlite":
+            session.close()
+        else:
+            await run_in_threadpool(session.close)
 
 
 SessionDep = Annotated[Session, Depends(get_db)]

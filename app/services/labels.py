@@ -1,19 +1,28 @@
-"""Saving one answer: the hot path of the server, one short transaction in plain SQL.
+"""Saving one answer: the hot path of the server, in plain SQL.
 
-The statements are prebuilt ``text()`` constructs run on the session's Connection:
-building and ORM-executing Core statements per request cost about ten times more
-than the database work itself (measured with cProfile on SQLite).
+``save_label`` is one short transaction on a Session (PostgreSQL, and any caller with a
+Session). Its statements are prebuilt ``text()`` constructs run on the session's
+Connection: building and ORM-executing Core statements per request cost about ten times
+more than the database work itself (measured with cProfile on SQLite).
+
+On a SQLite file the label route uses ``SQLiteLabelWriter`` instead: the same upsert
+and event, group-committed by one writer thread on the raw sqlite3 connection.
 """
 
 from __future__ import annotations
 
+import asyncio
+import queue
+import sqlite3
+import threading
+import weakref
 from dataclasses import dataclass
 
-from sqlalchemy import text
+from sqlalchemy import DateTime, Engine, event, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.core.db import write_transaction
+from app.core.db import is_sqlite_file, open_sqlite_connection, write_lock, write_transaction
 from app.models import utcnow
 
 _SELECT = "SELECT id, label, revision FROM labels WHERE participant_id = :p AND clip = :c AND step = :s"
@@ -72,3 +81,239 @@ def _save_in_transaction(db: Session, participant_id: int, clip: int, step: int,
                                     "now": now})
     conn.execute(INSERT_EVENT, {**key, "label": label, "ms": response_ms, "revision": revision, "now": now})
     return SavedLabel(revision, changed=True)
+
+
+class Unauthenticated(Exception):
+    """No participant has this session token (HTTP 401)."""
+
+
+class SessionSubmitted(Exception):
+    """The participant's session is submitted; its labels are final (HTTP 409)."""
+
+
+#: the writer thread's plain-DBAPI statements (qmark style, sqlite3)
+_SQLITE_PARTICIPANT = "SELECT id, status FROM participants WHERE token_hash = ? AND study_id = ?"
+_SQLITE_SELECT = "SELECT id, label, revision FROM labels WHERE participant_id = ? AND clip = ? AND step = ?"
+_SQLITE_INSERT = ("INSERT INTO labels (participant_id, clip, step, label, response_ms, revision, created_at, "
+                  "updated_at) VALUES (?, ?, ?, ?, ?, 1, ?, ?)")
+_SQLITE_UPDATE = "UPDATE labels SET label = ?, response_ms = ?, revision = ?, updated_at = ? WHERE id = ?"
+_SQLITE_EVENT = ("INSERT INTO label_events (participant_id, clip, step, label, response_ms, revision, created_at) "
+                 "VALUES (?, ?, ?, ?, ?, ?, ?)")
+#: labels committed together at most; bounds how long one group holds the writer lock (~30 us per label)
+MAX_GROUP = 256
+
+
+@dataclass(slots=True)
+class LabelWrite:
+    """One label PUT: who (by token hash), what, and (when queued) the loop and future its request awaits."""
+
+    token_hash: str
+    study_id: str
+    clip: int
+    step: int
+    label: str
+    response_ms: int
+    loop: asyncio.AbstractEventLoop | None = None
+    future: asyncio.Future | None = None
+
+
+class SQLiteLabelWriter:
+    """Group commit for SQLite: one thread owns one connection and saves queued labels together.
+
+    Each request's future gets its revision only after the COMMIT of the group that holds
+    its label has returned (acknowledged = committed). The token lookup and the status
+    check run in that same transaction, so a session submitted just before cannot write.
+    A group is one ``BEGIN IMMEDIATE`` ... ``COMMIT`` under this process's writer lock
+    (app.core.db.write_lock), so it serialises with every other writer of the process.
+
+    Why: on a 2-core machine a threadpool hop per label (and a commit per label) cost
+    more than the database work itself; with 200 participants the queue fills while one
+    group commits and the next group takes all of it. When nothing is committing,
+    ``save_now`` commits the label on the event loop itself, which is cheaper still.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self._conn = open_sqlite_connection(engine)  # autocommit mode: the writer issues BEGIN/COMMIT itself
+        self._lock = write_lock(engine) or threading.Lock()
+        #: timestamps stored exactly as the ORM and the text() path store them
+        self._timestamp = DateTime(timezone=True).dialect_impl(engine.dialect).bind_processor(engine.dialect)
+        self._queue: queue.SimpleQueue[LabelWrite | None] = queue.SimpleQueue()
+        #: writes submitted and not yet committed (or failed)
+        self._pending = 0
+        self._pending_lock = threading.Lock()
+        # The event loop's own connection for save_now: never waits for another process
+        # (busy_timeout 0) and never checkpoints (that is left to the threads' connections).
+        self._inline = open_sqlite_connection(engine, busy_timeout_ms=0)
+        self._inline.execute("PRAGMA wal_autocheckpoint=0")
+        #: commit on the caller's thread only where a COMMIT does not fsync (WAL, synchronous <= NORMAL)
+        self._inline_ok = self._inline.execute("PRAGMA synchronous").fetchone()[0] <= 1
+        self._thread = threading.Thread(target=self._run, name="sqlite-label-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, write: LabelWrite) -> None:
+        with self._pending_lock:
+            self._pending += 1
+        self._queue.put(write)
+
+    def save_now(self, write: LabelWrite):
+        """Save on the calling thread (the event loop) when that cannot wait; else None.
+
+        Returns the outcome (revision or Unauthenticated/SessionSubmitted) after COMMIT,
+        or None when another writer of this process holds the lock, a submitted write
+        has not committed yet (this one must not overtake it), another process holds
+        the database, or a COMMIT would fsync: then ``submit`` it to the writer thread,
+        which waits. The transaction is ~0.05 ms; handing it to the thread and back
+        costs ~0.15 ms of the loop's CPU.
+        """
+        if not self._inline_ok or not self._lock.acquire(blocking=False):
+            return None
+        conn = self._inline
+        try:
+            if self._pending:
+                return None
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+            except sqlite3.OperationalError:  # "database is locked": another process is writing
+                return None
+            try:
+                outcome = self._save(conn, write)
+                conn.execute("COMMIT")
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+            return outcome
+        finally:
+            self._lock.release()
+
+    def close(self) -> None:
+        """Finish what is queued, stop the thread and close its connection."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join(timeout=30)
+
+    def _run(self) -> None:
+        try:
+            while True:
+                first = self._queue.get()
+                if first is None:
+                    return
+                group = [first]
+                while len(group) < MAX_GROUP:
+                    try:
+                        item = self._queue.get_nowait()
+                    except queue.Empty:
+                        break
+                    if item is None:
+                        self._queue.put(None)  # stop after this group
+                        break
+                    group.append(item)
+                outcomes = self._commit_group(group)
+                with self._pending_lock:
+                    self._pending -= len(group)
+                _deliver(group, outcomes)
+        finally:
+            self._conn.close()
+            with self._lock:
+                self._inline.close()
+
+    def _commit_group(self, group: list[LabelWrite]) -> list:
+        """Revisions or exceptions, one per write, all from one committed transaction.
+
+        If the group's transaction fails, each write is retried alone, so one bad write
+        fails only its own request.
+        """
+        try:
+            return self._transaction(group)
+        except Exception as e:
+            if len(group) == 1:
+                return [e]
+        outcomes = []
+        for write in group:
+            try:
+                outcomes.extend(self._transaction([write]))
+            except Exception as e:
+                outcomes.append(e)
+        return outcomes
+
+    def _transaction(self, group: list[LabelWrite]) -> list:
+        conn = self._conn
+        with self._lock:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                outcomes = [self._save(conn, w) for w in group]
+                conn.execute("COMMIT")
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+        return outcomes
+
+    def _save(self, conn, w: LabelWrite):
+        who = conn.execute(_SQLITE_PARTICIPANT, (w.token_hash, w.study_id)).fetchone()
+        if who is None:
+            return Unauthenticated()
+        participant_id, status = who
+        if status == "submitted":
+            return SessionSubmitted()
+        row = conn.execute(_SQLITE_SELECT, (participant_id, w.clip, w.step)).fetchone()
+        now = self._timestamp(utcnow())
+        if row is None:
+            revision = 1
+            conn.execute(_SQLITE_INSERT, (participant_id, w.clip, w.step, w.label, w.response_ms, now, now))
+        elif row[1] == w.label:
+            return row[2]
+        else:
+            revision = row[2] + 1
+            conn.execute(_SQLITE_UPDATE, (w.label, w.response_ms, revision, now, row[0]))
+        conn.execute(_SQLITE_EVENT, (participant_id, w.clip, w.step, w.label, w.response_ms, revision, now))
+        return revision
+
+
+def _deliver(group: list[LabelWrite], outcomes: list) -> None:
+    """Hand each outcome to its request's event loop: one wake-up per loop, not per label."""
+    by_loop: dict[asyncio.AbstractEventLoop, list] = {}
+    for write, outcome in zip(group, outcomes):
+        by_loop.setdefault(write.loop, []).append((write.future, outcome))
+    for loop, pairs in by_loop.items():
+        try:
+            loop.call_soon_threadsafe(_resolve, pairs)
+        except RuntimeError:  # that loop has closed: nobody is waiting any more
+            pass
+
+
+def _resolve(pairs: list) -> None:
+    for future, outcome in pairs:
+        if future.done():  # the request was cancelled (client gone); its label is committed anyway
+            continue
+        if isinstance(outcome, BaseException):
+            future.set_exception(outcome)
+        else:
+            future.set_result(outcome)
+
+
+_WRITERS: weakref.WeakKeyDictionary[Engine, SQLiteLabelWriter] = weakref.WeakKeyDictionary()
+_WRITERS_LOCK = threading.Lock()
+
+
+def sqlite_label_writer(engine: Engine) -> SQLiteLabelWriter | None:
+    """The group-commit writer of a SQLite file ``engine`` (started on first use); None otherwise.
+
+    It stops when the engine is disposed or garbage-collected.
+    """
+    writer = _WRITERS.get(engine)
+    if writer is not None:
+        return writer
+    if not is_sqlite_file(engine):
+        return None
+    with _WRITERS_LOCK:
+        writer = _WRITERS.get(engine)
+        if writer is None:
+            writer = _WRITERS[engine] = SQLiteLabelWriter(engine)
+            event.listen(engine, "engine_disposed", _stop_writer)
+            weakref.finalize(engine, writer.close)
+    return writer
+
+
+def _stop_writer(engine: Engine) -> None:
+    writer = _WRITERS.pop(engine, None)
+    if writer is not None:
+        writer.close()

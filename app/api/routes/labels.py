@@ -2,16 +2,130 @@
 
 from __future__ import annotations
 
+import asyncio
+import json
+
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 
-from app.api.schemas import LabelIn, LabelOut
-from app.services.labels import save_label
+from app.api.schemas import DAY_MS, LabelIn, LabelOut
+from app.core.security import token_hash
+from app.services.labels import LabelWrite, SessionSubmitted, Unauthenticated, save_label, sqlite_label_writer
 from app.services.participants import current_participant
 from app.services.study import RunningStudy
 
-router = APIRouter(prefix="/api/labels", tags=["labels"])
+UNAUTHENTICATED = "missing or unknown X-Session-Token; start a session first"
+SUBMITTED = "this session is submitted; its labels are final"
+LABEL_VALUES = frozenset(LabelIn.model_fields["label"].annotation.__args__)
+#: the only body shape the fast path accepts; anything else goes to FastAPI's validation
+LABEL_KEYS = frozenset(LabelIn.model_fields)
+
+
+class LabelRoute(APIRoute):
+    """The label PUT, answered without FastAPI's per-request machinery on a SQLite file.
+
+    FastAPI's request handler (Request object, exit stacks, dependency solving, pydantic
+    validation, a threadpool hop) cost several times the database work of a label. This
+    route handles the well-formed request by hand: ASCII-digit path parameters, a JSON
+    body of exactly {"label": one of LabelIn's values, "response_ms": int in range},
+    then the same checks in the same order as ``put_label`` and the save through the
+    group-commit writer. Every other request (malformed, PostgreSQL) is replayed into
+    FastAPI's own handler, so errors and the OpenAPI schema are FastAPI's.
+    """
+
+    async def handle(self, scope, receive, send) -> None:
+        writer = sqlite_label_writer(scope["app"].state.engine) if scope["method"] == "PUT" else None
+        if writer is None:
+            return await super().handle(scope, receive, send)
+        body, more = b"", True
+        while more:
+            message = await receive()
+            if message["type"] != "http.request":  # client gone: let FastAPI deal with it
+                return await super().handle(scope, _replay(body, message, receive), send)
+            body += message.get("body", b"")
+            more = message.get("more_body", False)
+        parsed = _parse_label_put(scope, body)
+        if parsed is None:
+            return await super().handle(scope, _replay(body, None, receive), send)
+        clip, step, label, response_ms, token = parsed
+        rs: RunningStudy = scope["app"].state.running_study
+        if (clip, step) not in rs.actions:
+            return await _send_json(send, 404, {"detail": f"clip {clip} has no step {step}"})
+        if label == "not_sure" and not rs.study.allow_not_sure:
+            return await _send_json(send, 422, {"detail": "this study does not offer 'not_sure'"})
+        if not token or len(token) > 128:
+            return await _send_json(send, 401, {"detail": UNAUTHENTICATED})
+        write = LabelWrite(token_hash(token), rs.study.id, clip, step, label, response_ms, None, None)
+        revision = writer.save_now(write)
+        if revision is None:
+            write.loop = asyncio.get_running_loop()
+            write.future = write.loop.create_future()
+            writer.submit(write)
+            try:
+                revision = await write.future
+            except (Unauthenticated, SessionSubmitted) as e:
+                revision = e
+        if isinstance(revision, Unauthenticated):
+            return await _send_json(send, 401, {"detail": UNAUTHENTICATED})
+        if isinstance(revision, SessionSubmitted):
+            return await _send_json(send, 409, {"detail": SUBMITTED})
+        # the JSONResponse body, formatted directly (label is one of LABEL_VALUES: nothing to escape)
+        await _send(send, 200, b'{"clip":%d,"step":%d,"label":"%s","revision":%d}'
+                    % (clip, step, label.encode(), revision))
+
+
+def _parse_label_put(scope, body: bytes) -> tuple[int, int, str, int, str | None] | None:
+    """(clip, step, label, response_ms, token) of a well-formed request, else None."""
+    params = scope.get("path_params", {})
+    clip, step = params.get("clip", ""), params.get("step", "")
+    if not (clip.isascii() and clip.isdigit() and step.isascii() and step.isdigit()) or len(clip + step) > 12:
+        return None
+    content_type, token = None, None
+    for name, value in scope["headers"]:
+        if name == b"content-type":
+            content_type = value
+        elif name == b"x-session-token":
+            token = value.decode("latin-1")
+    if content_type != b"application/json":
+        return None
+    try:
+        data = json.loads(body)
+    except ValueError:
+        return None
+    if type(data) is not dict or data.keys() != LABEL_KEYS:
+        return None
+    label, response_ms = data["label"], data["response_ms"]
+    if label not in LABEL_VALUES or type(response_ms) is not int or not 0 <= response_ms <= DAY_MS:
+        return None
+    return int(clip), int(step), label, response_ms, token
+
+
+def _replay(body: bytes, last_message, receive):
+    """A ``receive`` that first gives back the body already read (and the message after it)."""
+    pending = [{"type": "http.request", "body": body, "more_body": False}]
+    if last_message is not None:
+        pending = [{"type": "http.request", "body": body, "more_body": True}, last_message]
+
+    async def replay():
+        return pending.pop(0) if pending else await receive()
+
+    return replay
+
+
+async def _send_json(send, status: int, content: dict) -> None:
+    """What JSONResponse sends: compact UTF-8 JSON with its length."""
+    await _send(send, status, json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode())
+
+
+async def _send(send, status: int, body: bytes) -> None:
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-length", str(len(body)).encode()), (b"content-type", b"application/json")]})
+    await send({"type": "http.response.body", "body": body})
+
+
+router = APIRouter(prefix="/api/labels", tags=["labels"], route_class=LabelRoute)
 
 
 #: documented by hand: read from request.headers, because FastAPI's per-request parameter
@@ -30,6 +144,8 @@ async def put_label(clip: int, step: int, body: LabelIn, request: Request) -> JS
     dependency or sync endpoint would be a thread hop of its own, measured as the
     largest cost of this route).
     """
+    # (This docstring is the operation's OpenAPI description.) On a SQLite file,
+    # well-formed requests are answered by LabelRoute.handle and never get here.
     rs: RunningStudy = request.app.state.running_study
     if (clip, step) not in rs.actions:
         raise HTTPException(status_code=404, detail=f"clip {clip} has no step {step}")
@@ -47,7 +163,7 @@ def _authenticate_and_save(sessionmaker, rs: RunningStudy, token: str | None, cl
     with sessionmaker() as db:
         who = current_participant(db, rs, token)
         if who is None:
-            raise HTTPException(status_code=401, detail="missing or unknown X-Session-Token; start a session first")
+            raise HTTPException(status_code=401, detail=UNAUTHENTICATED)
         if who.status == "submitted":
-            raise HTTPException(status_code=409, detail="this session is submitted; its labels are final")
+            raise HTTPException(status_code=409, detail=SUBMITTED)
         return save_label(db, who.id, clip, step, body.label, body.response_ms).revision

@@ -1,0 +1,105 @@
+"""The SQLite group-commit writer thread: the path a label takes when it cannot be
+committed on the event loop (synchronous=FULL, or another writer holds the lock).
+
+The rest of tests/app runs with synchronous=NORMAL, where an uncontended label commits
+on the event loop; here FULL forces every label through the writer thread, which must
+keep exactly the same semantics: acknowledged = committed, one row per action, events.
+"""
+
+import threading
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from app.core.config import load_settings
+from app.main import create_app
+from app.models import Label, LabelEvent
+from app.services import labels as label_service
+from tests.app.utils.participants import ADMIN_TOKEN, every_action, start_participant
+
+
+@pytest.fixture
+def app(tmp_path, media_root):
+    settings = load_settings(DATA_DIR=tmp_path, MEDIA_DIR=media_root,
+                             DATABASE_URL=f"sqlite:///{tmp_path / 'clear_study.sqlite'}",
+                             ADMIN_TOKEN=ADMIN_TOKEN, PSEUDONYM_SECRET="test-pseudonym-secret",
+                             ENVIRONMENT="development", ONE_SESSION_PER_WORKER=None, SQLITE_SYNCHRONOUS="FULL")
+    application = create_app(settings)
+    yield application
+    application.state.engine.dispose()
+
+
+@pytest.fixture
+def queued(monkeypatch):
+    """Count the labels handed to the writer thread."""
+    calls = []
+    real_submit = label_service.SQLiteLabelWriter.submit
+
+    def submit(self, write):
+        calls.append((write.clip, write.step))
+        return real_submit(self, write)
+
+    monkeypatch.setattr(label_service.SQLiteLabelWriter, "submit", submit)
+    return calls
+
+
+def put(client, session, clip, step, label="good", response_ms=900):
+    return client.put(f"/api/labels/{clip}/{step}", json={"label": label, "response_ms": response_ms},
+                      headers=session["headers"])
+
+
+def test_every_label_goes_through_the_thread_with_the_same_semantics(app, queued):
+    with TestClient(app) as client:
+        s = start_participant(client)
+        assert put(client, s, 0, 0).json() == {"clip": 0, "step": 0, "label": "good", "revision": 1}
+        assert put(client, s, 0, 0).json()["revision"] == 1  # identical repeat: no-op
+        assert put(client, s, 0, 0, "bad").json()["revision"] == 2  # changed: overwrite + event
+        assert put(client, s, 0, 1).status_code == 200
+        assert client.put("/api/labels/0/2", json={"label": "good", "response_ms": 1},
+                          headers={"X-Session-Token": "not-a-token"}).status_code == 401
+    assert len(queued) == 5
+    with app.state.sessionmaker() as db:
+        rows = db.execute(select(Label.clip, Label.step, Label.label, Label.revision).order_by(Label.id)).all()
+        assert [tuple(r) for r in rows] == [(0, 0, "bad", 2), (0, 1, "good", 1)]
+        events = db.execute(select(LabelEvent.label, LabelEvent.revision).order_by(LabelEvent.id)).all()
+        assert [tuple(e) for e in events] == [("good", 1), ("bad", 2), ("good", 1)]
+
+
+def test_concurrent_labels_are_each_committed_once_before_their_200(app):
+    """Many participants at once: each 200 means its row is there, and no row is duplicated."""
+    with TestClient(app) as client:
+        sessions = [start_participant(client, "synthetic", worker_id=f"T{i}") for i in range(8)]
+        acknowledged, failures = [], []
+
+        def participant(s):
+            for clip, step in every_action():
+                r = put(client, s, clip, step)
+                (acknowledged if r.status_code == 200 else failures).append((s["participant"], clip, step))
+
+        threads = [threading.Thread(target=participant, args=(s,)) for s in sessions]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert failures == []
+    assert len(acknowledged) == 8 * len(every_action())
+    with app.state.sessionmaker() as db:
+        assert db.execute(select(func.count()).select_from(Label)).scalar_one() == len(acknowledged)
+        duplicated = db.execute(select(Label.participant_id, Label.clip, Label.step)
+                                .group_by(Label.participant_id, Label.clip, Label.step)
+                                .having(func.count() > 1)).all()
+        assert duplicated == []
+
+
+def test_a_submitted_session_cannot_write_through_the_thread(app):
+    with TestClient(app) as client:
+        s = start_participant(client)
+        for clip, step in every_action():
+            assert put(client, s, clip, step).status_code == 200
+        assert client.post("/api/complete", headers=s["headers"]).status_code == 200
+        assert client.post("/api/submitted", headers=s["headers"]).status_code == 200
+        r = put(client, s, 0, 0, "bad")
+        assert r.status_code == 409
+    with app.state.sessionmaker() as db:
+        assert db.execute(select(Label.label).where(Label.clip == 0, Label.step == 0)).scalar_one() == "good"
