@@ -2,7 +2,9 @@
 
 Each participant makes the requests the study page makes (GET /api/study, POST
 /api/sessions, PUT /api/labels/{clip}/{step} for all 12 actions, POST
-/api/complete) over one pooled ``httpx.AsyncClient`` on loopback, at most
+/api/complete) on loopback, each over its own keep-alive HTTP/1.1 connection
+(tests/participants.py's asyncio ``KeepAliveClient``; ``--client httpx`` uses pooled
+``httpx.AsyncClient``s, which cost more CPU than the server), at most
 ``--concurrency`` at a time. The script prints labels/s, p50/p99 latency per
 request kind and the errors, then reads the database directly and checks that
 every label the server acknowledged is stored, exactly once. Exit code 1 if not.
@@ -51,6 +53,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "throwaway PostgreSQL server (default: SQLite in a temp data dir)")
     parser.add_argument("--workers", type=int, default=1, help="uvicorn worker processes of the started server")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated answers (default 0)")
+    parser.add_argument("--client", choices=["keep-alive", "httpx"], default="keep-alive",
+                        help="HTTP client of the simulated participants: tests/participants.py's light "
+                             "KeepAliveClient (default) or httpx.AsyncClient (costs more CPU than the server)")
     parser.add_argument("--max-seconds", type=float, default=600.0, help="give up after this long (default 600)")
     parser.add_argument("--json", type=Path, help="also write the figures, config and versions to this file")
     args = parser.parse_args(argv)
@@ -135,7 +140,8 @@ def run(args: argparse.Namespace) -> int:
         client_cpu, started = time.process_time(), time.perf_counter()
         try:
             runs = asyncio.run(asyncio.wait_for(
-                run_crowd(base_url, args.participants, concurrency=args.concurrency, seed=args.seed),
+                run_crowd(base_url, args.participants, concurrency=args.concurrency, seed=args.seed,
+                          keep_alive_client=args.client == "keep-alive"),
                 timeout=args.max_seconds))
         except TimeoutError:
             print(f"load: the sessions did not finish within --max-seconds {args.max_seconds:g}", file=sys.stderr)
