@@ -18,7 +18,8 @@ from fastapi.staticfiles import StaticFiles
 from app.api.routes import admin, export, labels, replay, sessions
 from app.api.routes import study as study_routes
 from app.core.config import Settings, get_settings
-from app.core.db import ensure_sqlite_directory, make_engine, pool_capacity, session_factory, upgrade_to_head
+from app.core.db import (WalCheckpointer, ensure_sqlite_directory, is_sqlite_file, make_engine, pool_capacity,
+                         session_factory, upgrade_to_head)
 from app.core.http import BodyLimitMiddleware, DatabaseSlotsMiddleware, SecurityHeadersMiddleware
 from app.core.security import resolve_pseudonym_secret
 from app.media import StudyMedia, find_rendered
@@ -60,6 +61,8 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
                   lifespan=_limit_worker_threads(settings.WORKER_THREADS))
     app.state.settings = settings
     app.state.engine = engine
+    if is_sqlite_file(engine):
+        app.state.wal_checkpointer = WalCheckpointer(engine)
     app.state.sessionmaker = sessionmaker
     app.state.running_study = running
     app.add_exception_handler(RequestValidationError, _validation_error)

@@ -18,6 +18,7 @@ TEMPLATES_DIR = Path(__file__).resolve().parents[2] / "templates"
 templates = Jinja2Templates(directory=str(TEMPLATES_DIR))
 
 ADMIN_COOKIE = "clear_admin"
+UNAUTHENTICATED = "missing or unknown X-Session-Token; start a session first"
 
 
 async def get_running_study(request: Request) -> RunningStudy:
@@ -39,7 +40,7 @@ def get_current_participant(
 ) -> CurrentParticipant:
     who = current_participant(db, rs, x_session_token)
     if who is None:
-        raise HTTPException(status_code=401, detail="missing or unknown X-Session-Token; start a session first")
+        raise HTTPException(status_code=401, detail=UNAUTHENTICATED)
     return who
 
 

@@ -91,6 +91,45 @@ def open_sqlite_connection(engine: Engine, *, busy_timeout_ms: int = 30000) -> s
     return connection
 
 
+#: seconds between WAL checkpoints of a served SQLite file
+CHECKPOINT_INTERVAL_S = 1.0
+
+
+class WalCheckpointer:
+    """Merges SQLite's write-ahead log back into the database file every ``interval_s``.
+
+    The label and session fast paths commit on connections that never checkpoint
+    (``wal_autocheckpoint=0``: a checkpoint must not run on the event loop), so without
+    this the ``-wal`` file would grow without bound over a study (~220 KB a session).
+    A PASSIVE checkpoint copies what no reader still needs and never blocks a writer;
+    it runs on this thread's own connection, outside the pool.
+    """
+
+    def __init__(self, engine: Engine, interval_s: float | None = None) -> None:
+        self._engine = engine
+        self._interval_s = CHECKPOINT_INTERVAL_S if interval_s is None else interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sqlite-wal-checkpoint", daemon=True)
+        self._thread.start()
+        event.listen(engine, "engine_disposed", lambda _engine: self.stop())
+
+    def _run(self) -> None:
+        connection = open_sqlite_connection(self._engine, busy_timeout_ms=0)
+        try:
+            while not self._stop.wait(self._interval_s):
+                try:
+                    connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+                except sqlite3.OperationalError:  # busy or locked: try again next time
+                    pass
+        finally:
+            connection.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=10)
+
+
 def write_lock(engine: Engine) -> threading.Lock | None:
     """This process's SQLite writer lock for ``engine`` (None for other databases)."""
     return _WRITE_LOCKS.get(id(engine))

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import sqlite3
+import threading
 import uuid
+import weakref
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 
-from sqlalchemy import func, select, text, update
+from sqlalchemy import Engine, event, func, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.core.db import write_transaction
+from app.core.db import is_sqlite_file, open_sqlite_connection, write_lock, write_transaction
 from app.core.security import completion_code, new_session_token, pseudonym, token_hash
 from app.models import Label, Participant, utcnow
+from app.services.labels import Unauthenticated
 from app.services.study import RunningStudy
 
 PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
@@ -83,26 +87,24 @@ def start_session(db: Session, rs: RunningStudy, platform: str, ids: dict) -> Se
     Raises PreviewForbidden for MTurk's preview assignment and SessionConflict when
     the worker already finished under another assignment (one session per worker).
     """
-    if ids.get("assignment_id") == PREVIEW_ASSIGNMENT:
-        raise PreviewForbidden("a HIT preview cannot start a session; accept the HIT first")
-    identity, assignment = identity_of(platform, ids, rs.one_session_per_worker)
-    name = pseudonym(rs.pseudonym_secret, identity)
-    raw = {k: ids[k] for k in RAW_ID_FIELDS if ids.get(k)}
-    token = new_session_token()
+    request = session_request(rs, platform, ids)
     for _attempt in range(2):  # a concurrent first request for the same identity -> resume it
         with write_transaction(db):
             existing = db.execute(
-                select(Participant).where(Participant.study_id == rs.study.id, Participant.pseudonym == name)
+                select(Participant).where(Participant.study_id == rs.study.id,
+                                          Participant.pseudonym == request.pseudonym)
             ).scalar_one_or_none()
             if existing is not None:
-                _check_may_resume(existing, assignment, rs.one_session_per_worker)
-                existing.token_hash = token_hash(token)
-                if existing.status not in FINISHED:
-                    existing.raw_ids = {**existing.raw_ids, **raw}  # a new assignment is where to submit
-                return SessionStart(existing, token, created=False)
+                check_may_resume(existing.status, existing.platform, existing.raw_ids, request.assignment,
+                                 rs.one_session_per_worker)
+                existing.token_hash = request.token_hash
+                raw_ids = resumed_raw_ids(existing.status, existing.raw_ids, request.raw_ids)
+                if raw_ids is not None:
+                    existing.raw_ids = raw_ids
+                return SessionStart(existing, request.token, created=False)
             participant = Participant(
-                study_id=rs.study.id, study_digest=rs.digest, pseudonym=name, platform=platform,
-                token_hash=token_hash(token), clip_order="", status="started", raw_ids=raw,
+                study_id=rs.study.id, study_digest=rs.digest, pseudonym=request.pseudonym, platform=platform,
+                token_hash=request.token_hash, clip_order="", status="started", raw_ids=request.raw_ids,
             )
             db.add(participant)
             try:
@@ -110,16 +112,48 @@ def start_session(db: Session, rs: RunningStudy, platform: str, ids: dict) -> Se
             except IntegrityError:
                 db.rollback()
                 continue
-            participant.clip_order = "-".join(map(str, rs.order_for(participant.id)))
-            return SessionStart(participant, token, created=True)
+            participant.clip_order = clip_order_text(rs, participant.id)
+            return SessionStart(participant, request.token, created=True)
     raise SessionConflict("this participant is being created by another request; try again")
 
 
-def _check_may_resume(p: Participant, assignment: str | None, one_session: bool) -> None:
+@dataclass(frozen=True)
+class SessionRequest:
+    """What a POST /api/sessions derives from its body before touching the database."""
+
+    pseudonym: str
+    assignment: str | None
+    raw_ids: dict
+    token: str
+    token_hash: str
+
+
+def session_request(rs: RunningStudy, platform: str, ids: dict) -> SessionRequest:
+    """The pseudonym, assignment, raw IDs and new token of a session request; PreviewForbidden for a preview."""
+    if ids.get("assignment_id") == PREVIEW_ASSIGNMENT:
+        raise PreviewForbidden("a HIT preview cannot start a session; accept the HIT first")
+    identity, assignment = identity_of(platform, ids, rs.one_session_per_worker)
+    token = new_session_token()
+    return SessionRequest(pseudonym(rs.pseudonym_secret, identity), assignment,
+                          {k: ids[k] for k in RAW_ID_FIELDS if ids.get(k)}, token, token_hash(token))
+
+
+def check_may_resume(status: str, platform: str, raw_ids: dict, assignment: str | None, one_session: bool) -> None:
     """A finished participant may come back only under the assignment they finished (a reload)."""
-    finished_under = p.raw_ids.get(PERSON_AND_ASSIGNMENT_FIELDS.get(p.platform, (None, ""))[1])
-    if p.status in FINISHED and one_session and assignment and finished_under not in (None, assignment):
+    finished_under = raw_ids.get(PERSON_AND_ASSIGNMENT_FIELDS.get(platform, (None, ""))[1])
+    if status in FINISHED and one_session and assignment and finished_under not in (None, assignment):
         raise SessionConflict("you have already taken part in this study; thank you! Please return this HIT")
+
+
+def resumed_raw_ids(status: str, stored: dict, given: dict) -> dict | None:
+    """The raw IDs to store on a resume, None to leave them: an unfinished session's new assignment
+    is where to submit; a finished session keeps the IDs it finished under."""
+    return None if status in FINISHED else {**stored, **given}
+
+
+def clip_order_text(rs: RunningStudy, participant_id: int) -> str:
+    """The stored clip order ("2-0-3-1") of the participant with this (1-based, arrival-ordered) id."""
+    return "-".join(map(str, rs.order_for(participant_id)))
 
 
 def current_participant(db: Session, rs: RunningStudy, token: str | None) -> CurrentParticipant | None:
@@ -148,16 +182,26 @@ def complete_session(db: Session, rs: RunningStudy, who: CurrentParticipant) -> 
     """
     with write_transaction(db):
         n = db.execute(select(func.count()).select_from(Label).where(Label.participant_id == who.id)).scalar_one()
-        if n < rs.n_actions:
-            raise SessionConflict(f"{n} of {rs.n_actions} actions are labelled; label them all first")
+        check_all_labelled(rs, n)
         p = db.get(Participant, who.id)
         if p.completion_code is None:
-            p.completion_code = (rs.study.platforms.prolific_completion_code if p.platform == "prolific"
-                                 else completion_code(rs.pseudonym_secret, p.pseudonym))
+            p.completion_code = completion_code_of(rs, p.platform, p.pseudonym)
         if p.status == "started":
             p.status, p.completed_at = "completed", utcnow()
         code, platform, raw = p.completion_code, p.platform, dict(p.raw_ids)
     return {"completion_code": code, "status": p.status, "submit": submit_instructions(platform, raw, code)}
+
+
+def check_all_labelled(rs: RunningStudy, n_labelled: int) -> None:
+    """SessionConflict (the 409 of POST /api/complete) unless every action has a label."""
+    if n_labelled < rs.n_actions:
+        raise SessionConflict(f"{n_labelled} of {rs.n_actions} actions are labelled; label them all first")
+
+
+def completion_code_of(rs: RunningStudy, platform: str, pseudonym_: str) -> str:
+    """Prolific's study-wide code, or the participant's own (MTurk, links)."""
+    return (rs.study.platforms.prolific_completion_code if platform == "prolific"
+            else completion_code(rs.pseudonym_secret, pseudonym_))
 
 
 def submit_instructions(platform: str, raw: dict, code: str) -> dict:
@@ -193,3 +237,198 @@ def effective_status(status: str, last_activity: datetime | None, now: datetime,
 def as_utc(t: datetime) -> datetime:
     """SQLite returns naive datetimes; everything stored is UTC."""
     return t.replace(tzinfo=timezone.utc) if t.tzinfo is None else t.astimezone(timezone.utc)
+
+
+#: SQLiteSessions' plain-DBAPI statements (qmark style, sqlite3)
+_SQLITE_BY_TOKEN = ("SELECT id, pseudonym, platform, status, clip_order, completion_code, raw_ids FROM participants "
+                    "WHERE token_hash = ? AND study_id = ?")
+_SQLITE_BY_PSEUDONYM = ("SELECT id, platform, status, clip_order, raw_ids FROM participants "
+                        "WHERE study_id = ? AND pseudonym = ?")
+_SQLITE_INSERT = ("INSERT INTO participants (study_id, study_digest, pseudonym, platform, token_hash, clip_order, "
+                  "status, raw_ids, completion_code, created_at, completed_at, submitted_at) "
+                  "VALUES (?, ?, ?, ?, ?, '', 'started', ?, NULL, ?, NULL, NULL)")
+_SQLITE_SET_ORDER = "UPDATE participants SET clip_order = ? WHERE id = ?"
+_SQLITE_SET_TOKEN = "UPDATE participants SET token_hash = ? WHERE id = ?"
+_SQLITE_SET_TOKEN_AND_IDS = "UPDATE participants SET token_hash = ?, raw_ids = ? WHERE id = ?"
+_SQLITE_SET_CODE = "UPDATE participants SET completion_code = ? WHERE id = ?"
+_SQLITE_COMPLETE = "UPDATE participants SET completion_code = ?, status = ?, completed_at = ? WHERE id = ?"
+_SQLITE_LABELS = ("SELECT clip, step, label, response_ms, revision FROM labels WHERE participant_id = ? "
+                  "ORDER BY clip, step")
+_SQLITE_COUNT = "SELECT count(*) FROM labels WHERE participant_id = ?"
+
+
+class SQLiteSessions:
+    """start_session, the progress read and complete_session in plain SQL on a SQLite file,
+    each one short transaction on the calling thread (the event loop).
+
+    Why: on the ORM path each of these requests cost 1.5-3 ms of server CPU, most of it in
+    the ORM and in threadpool hops that compete with the event loop for the GIL (and hold
+    the SQLite writer lock while waiting for it). The business rules are the same functions
+    the ORM path calls; only the reads and writes are spelled in SQL. A method returns None
+    when it cannot run without waiting (another writer of this process holds the lock,
+    another process holds the database, or a COMMIT would fsync): the caller then takes
+    the ORM path, which waits in a worker thread.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        # never wait for another process (busy_timeout 0): the ORM path waits instead
+        self._conn = open_sqlite_connection(engine, busy_timeout_ms=0)
+        self._conn.execute("PRAGMA wal_autocheckpoint=0")  # checkpoints are left to the threads' connections
+        self._commit_ok = self._conn.execute("PRAGMA synchronous").fetchone()[0] <= 1
+        self._write_lock = write_lock(engine) or threading.Lock()
+        #: this connection is used by one thread at a time (tests run several event loops)
+        self._conn_lock = threading.Lock()
+        columns = Participant.__table__.c
+        # values stored and read exactly as the ORM stores and reads them
+        self._timestamp = columns.created_at.type.dialect_impl(engine.dialect).bind_processor(engine.dialect)
+        json_type = columns.raw_ids.type.dialect_impl(engine.dialect)
+        self._dump_json = json_type.bind_processor(engine.dialect)
+        self._load_json = json_type.result_processor(engine.dialect, None)
+
+    def start(self, rs: RunningStudy, platform: str, ids: dict) -> tuple[dict, bool] | None:
+        """(SessionStarted body, created) like start_session + the progress read; None: use the ORM path.
+
+        Raises PreviewForbidden and SessionConflict as start_session does.
+        """
+        request = session_request(rs, platform, ids)
+
+        def work(conn: sqlite3.Connection):
+            row = conn.execute(_SQLITE_BY_PSEUDONYM, (rs.study.id, request.pseudonym)).fetchone()
+            if row is not None:
+                participant_id, stored_platform, status, order, raw_ids = row
+                raw_ids = self._load_json(raw_ids)
+                check_may_resume(status, stored_platform, raw_ids, request.assignment, rs.one_session_per_worker)
+                resumed = resumed_raw_ids(status, raw_ids, request.raw_ids)
+                if resumed is None:
+                    conn.execute(_SQLITE_SET_TOKEN, (request.token_hash, participant_id))
+                else:
+                    conn.execute(_SQLITE_SET_TOKEN_AND_IDS,
+                                 (request.token_hash, self._dump_json(resumed), participant_id))
+                created = False
+            else:
+                participant_id = conn.execute(_SQLITE_INSERT, (
+                    rs.study.id, rs.digest, request.pseudonym, platform, request.token_hash,
+                    self._dump_json(request.raw_ids), self._timestamp(utcnow()))).lastrowid
+                order, status = clip_order_text(rs, participant_id), "started"
+                conn.execute(_SQLITE_SET_ORDER, (order, participant_id))
+                created = True
+            body = self._progress(conn, rs, participant_id, request.pseudonym, status, order)
+            return {**body, "token": request.token}, created
+
+        return self._write(work)
+
+    def progress(self, rs: RunningStudy, token: str | None) -> dict | None:
+        """The GET /api/session body, or None when the connection is busy; Unauthenticated without a participant."""
+        if not self._conn_lock.acquire(blocking=False):
+            return None
+        try:
+            conn = self._conn
+            conn.execute("BEGIN")
+            try:
+                who = self._participant(conn, rs, token)
+                return self._progress(conn, rs, who[0], who[1], who[3], who[4])
+            finally:
+                conn.execute("COMMIT")
+        finally:
+            self._conn_lock.release()
+
+    def complete(self, rs: RunningStudy, token: str | None) -> dict | None:
+        """The POST /api/complete body like complete_session, or None: use the ORM path.
+
+        Raises Unauthenticated without a participant, SessionConflict while labels are missing.
+        """
+
+        def work(conn: sqlite3.Connection):
+            participant_id, name, platform, status, _order, code, raw_ids = self._participant(conn, rs, token)
+            check_all_labelled(rs, conn.execute(_SQLITE_COUNT, (participant_id,)).fetchone()[0])
+            new_code = code if code is not None else completion_code_of(rs, platform, name)
+            if status == "started":
+                conn.execute(_SQLITE_COMPLETE, (new_code, "completed", self._timestamp(utcnow()), participant_id))
+                status = "completed"
+            elif new_code != code:
+                conn.execute(_SQLITE_SET_CODE, (new_code, participant_id))
+            return {"completion_code": new_code, "status": status,
+                    "submit": submit_instructions(platform, self._load_json(raw_ids), new_code)}
+
+        return self._write(work)
+
+    def _participant(self, conn: sqlite3.Connection, rs: RunningStudy, token: str | None) -> tuple:
+        """The caller's participants row (as _SQLITE_BY_TOKEN selects it); Unauthenticated if none."""
+        row = None
+        if token and len(token) <= 128:
+            row = conn.execute(_SQLITE_BY_TOKEN, (token_hash(token), rs.study.id)).fetchone()
+        if row is None:
+            raise Unauthenticated()
+        return row
+
+    @staticmethod
+    def _progress(conn: sqlite3.Connection, rs: RunningStudy, participant_id: int, name: str, status: str,
+                  order_text: str) -> dict:
+        """The SessionOut body (keys in its field order), as the ORM path's labels_of + next_action give it."""
+        labels = [{"clip": c, "step": s, "label": lab, "response_ms": ms, "revision": rev}
+                  for c, s, lab, ms, rev in conn.execute(_SQLITE_LABELS, (participant_id,))]
+        order = [int(c) for c in order_text.split("-")]
+        return {"participant": name, "status": status, "clip_order": order, "labels": labels,
+                "next": rs.next_action(order, {(lab["clip"], lab["step"]) for lab in labels})}
+
+    def _write(self, work):
+        """``work(conn)`` in one BEGIN IMMEDIATE ... COMMIT under the writer lock; None if that would wait.
+
+        An exception from ``work`` rolls back and propagates.
+        """
+        if not self._commit_ok or not self._write_lock.acquire(blocking=False):
+            return None
+        try:
+            if not self._conn_lock.acquire(blocking=False):
+                return None
+            try:
+                conn = self._conn
+                try:
+                    conn.execute("BEGIN IMMEDIATE")
+                except sqlite3.OperationalError:  # "database is locked": another process is writing
+                    return None
+                try:
+                    outcome = work(conn)
+                    conn.execute("COMMIT")
+                except sqlite3.IntegrityError:  # another process created this participant: the ORM path resumes it
+                    conn.execute("ROLLBACK")
+                    return None
+                except BaseException:
+                    conn.execute("ROLLBACK")
+                    raise
+                return outcome
+            finally:
+                self._conn_lock.release()
+        finally:
+            self._write_lock.release()
+
+    def close(self) -> None:
+        with self._conn_lock:
+            self._conn.close()
+
+
+_SQLITE_SESSIONS: weakref.WeakKeyDictionary[Engine, SQLiteSessions] = weakref.WeakKeyDictionary()
+_SQLITE_SESSIONS_LOCK = threading.Lock()
+
+
+def sqlite_sessions(engine: Engine) -> SQLiteSessions | None:
+    """The SQL session path of a SQLite file ``engine`` (made on first use); None for other databases.
+
+    Its connection closes when the engine is disposed or garbage-collected.
+    """
+    sessions = _SQLITE_SESSIONS.get(engine)
+    if sessions is not None or not is_sqlite_file(engine):
+        return sessions
+    with _SQLITE_SESSIONS_LOCK:
+        sessions = _SQLITE_SESSIONS.get(engine)
+        if sessions is None:
+            sessions = _SQLITE_SESSIONS[engine] = SQLiteSessions(engine)
+            event.listen(engine, "engine_disposed", _close_sqlite_sessions)
+            weakref.finalize(engine, sessions.close)
+    return sessions
+
+
+def _close_sqlite_sessions(engine: Engine) -> None:
+    sessions = _SQLITE_SESSIONS.pop(engine, None)
+    if sessions is not None:
+        sessions.close()

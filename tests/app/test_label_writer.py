@@ -103,3 +103,36 @@ def test_a_submitted_session_cannot_write_through_the_thread(app):
         assert r.status_code == 409
     with app.state.sessionmaker() as db:
         assert db.execute(select(Label.label).where(Label.clip == 0, Label.step == 0)).scalar_one() == "good"
+
+
+
+def test_the_write_ahead_log_is_checkpointed_while_serving(tmp_path, media_root, monkeypatch):
+    """The fast paths never checkpoint on the event loop (wal_autocheckpoint=0), so only the
+    server's checkpointer moves committed labels from the -wal file into the database file;
+    without it the -wal file grows without bound over a study and the database file not at all."""
+    import time
+
+    import app.core.db
+
+    monkeypatch.setattr(app.core.db, "CHECKPOINT_INTERVAL_S", 0.05)
+    db_path = tmp_path / "clear_study.sqlite"
+    settings = load_settings(DATA_DIR=tmp_path, MEDIA_DIR=media_root, DATABASE_URL=f"sqlite:///{db_path}",
+                             ADMIN_TOKEN=ADMIN_TOKEN, PSEUDONYM_SECRET="test-pseudonym-secret",
+                             ENVIRONMENT="development", ONE_SESSION_PER_WORKER=None)
+    application = create_app(settings)
+    checkpointer = application.state.wal_checkpointer
+    try:
+        with TestClient(application) as client:
+            time.sleep(0.3)  # let the start-up writes be checkpointed first
+            size_before = db_path.stat().st_size
+            for i in range(30):
+                s = start_participant(client, "synthetic", worker_id=f"C{i}")
+                for clip, step in every_action():
+                    assert put(client, s, clip, step).status_code == 200
+            deadline = time.monotonic() + 10
+            while db_path.stat().st_size <= size_before and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert db_path.stat().st_size > size_before
+    finally:
+        application.state.engine.dispose()
+    assert not checkpointer._thread.is_alive()  # stopped with the engine

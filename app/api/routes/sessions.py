@@ -3,17 +3,89 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Response
+from fastapi.routing import APIRoute
+from pydantic import ValidationError
 
-from app.api.deps import CurrentParticipantDep, RunningStudyDep
+from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, RunningStudyDep
+from app.api.routes.labels import _replay, _send_json
 from app.api.schemas import CompleteOut, SessionCreate, SessionOut, SessionStarted, SubmittedOut
 from app.core.db import SessionDep
+from app.services.labels import Unauthenticated
 from app.services.participants import (
     PreviewForbidden, SessionConflict, complete_session, labels_of, mark_submitted,
-    start_session,
+    sqlite_sessions, start_session,
 )
 from app.services.study import RunningStudy
 
-router = APIRouter(prefix="/api", tags=["sessions"])
+
+#: (endpoint name, method) of the requests SessionRoute answers itself
+FAST_PATHS = frozenset({("create_session", "POST"), ("read_session", "GET"), ("complete", "POST")})
+
+
+class SessionRoute(APIRoute):
+    """POST /api/sessions, GET /api/session and POST /api/complete on a SQLite file, answered
+    in plain SQL on the event loop (app.services.participants.SQLiteSessions).
+
+    Through FastAPI these cost 1.5-3 ms of server CPU each (dependency solving, response
+    validation, the ORM, threadpool hops that compete with the event loop for the GIL and
+    delay the label PUTs). This route answers a well-formed request itself with the
+    bodies and statuses the endpoints below give. Everything else (a body that fails
+    validation, an over-long token header, a busy database, PostgreSQL) goes to FastAPI's
+    own handler, so errors and the OpenAPI schema stay FastAPI's.
+    """
+
+    async def handle(self, scope, receive, send) -> None:
+        sessions = sqlite_sessions(scope["app"].state.engine)
+        if sessions is None or (self.name, scope["method"]) not in FAST_PATHS:
+            return await super().handle(scope, receive, send)
+        rs: RunningStudy = scope["app"].state.running_study
+        token, content_type = None, None
+        for name, value in scope["headers"]:
+            if name == b"x-session-token":
+                token = value.decode("latin-1")
+            elif name == b"content-type":
+                content_type = value
+        if token is not None and len(token) > 128:  # FastAPI's 422 for the header
+            return await super().handle(scope, receive, send)
+        try:
+            if self.name == "create_session":
+                return await self._create(scope, receive, send, sessions, rs, content_type)
+            outcome = sessions.progress(rs, token) if self.name == "read_session" else sessions.complete(rs, token)
+        except Unauthenticated:
+            return await _send_json(send, 401, {"detail": UNAUTHENTICATED})
+        except SessionConflict as e:
+            return await _send_json(send, 409, {"detail": str(e)})
+        if outcome is None:
+            return await super().handle(scope, receive, send)
+        await _send_json(send, 200, outcome)
+
+    async def _create(self, scope, receive, send, sessions, rs: RunningStudy, content_type) -> None:
+        body, more = b"", True
+        while more:
+            message = await receive()
+            if message["type"] != "http.request":  # client gone: let FastAPI deal with it
+                return await super().handle(scope, _replay(body, message, receive), send)
+            body += message.get("body", b"")
+            more = message.get("more_body", False)
+        request = None
+        if content_type == b"application/json":
+            try:
+                request = SessionCreate.model_validate_json(body)
+            except ValidationError:
+                pass
+        if request is None:
+            return await super().handle(scope, _replay(body, None, receive), send)
+        try:
+            outcome = sessions.start(rs, request.platform, request.platform_ids())
+        except PreviewForbidden as e:
+            return await _send_json(send, 403, {"detail": str(e)})
+        if outcome is None:
+            return await super().handle(scope, _replay(body, None, receive), send)
+        started, created = outcome
+        await _send_json(send, 201 if created else 200, started)
+
+
+router = APIRouter(prefix="/api", tags=["sessions"], route_class=SessionRoute)
 
 
 def _progress(db, rs: RunningStudy, participant_id: int, pseudonym: str, status: str, order: list[int]) -> dict:
