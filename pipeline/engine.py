@@ -208,7 +208,6 @@ class _ClearRows:
         whether step t was taken (False after the goal with ``end_at_goal``).
         """
         label = episode_label(returns, self.r_max, self.r_min, episode, episodes)
-        n = returns.shape[0]
         best_flat = self.best_pairs.reshape(-1)
         pair_cells = pairs + self.pair_offset  # (row, pair) in best_flat
         include = valid & ~((label == STAGNATE)[:, None] & best_flat[pair_cells])

@@ -91,6 +91,36 @@ def open_sqlite_connection(engine: Engine, *, busy_timeout_ms: int = 30000) -> s
     return connection
 
 
+class PerSQLiteFile:
+    """One object per SQLite-file engine (None for other databases), made on first use.
+
+    The object's ``close()`` runs when the engine is disposed or garbage-collected. Used
+    for the fast paths' own connections and threads (label writer, session SQL).
+    """
+
+    def __init__(self, make) -> None:
+        self._make = make
+        self._objects: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._lock = threading.Lock()
+
+    def get(self, engine: Engine):
+        obj = self._objects.get(engine)
+        if obj is not None or not is_sqlite_file(engine):
+            return obj
+        with self._lock:
+            obj = self._objects.get(engine)
+            if obj is None:
+                obj = self._objects[engine] = self._make(engine)
+                event.listen(engine, "engine_disposed", self._dispose)
+                weakref.finalize(engine, obj.close)
+        return obj
+
+    def _dispose(self, engine: Engine) -> None:
+        obj = self._objects.pop(engine, None)
+        if obj is not None:
+            obj.close()
+
+
 #: seconds between WAL checkpoints of a served SQLite file
 CHECKPOINT_INTERVAL_S = 1.0
 

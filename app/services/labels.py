@@ -15,14 +15,13 @@ import asyncio
 import queue
 import sqlite3
 import threading
-import weakref
 from dataclasses import dataclass
 
-from sqlalchemy import DateTime, Engine, event, text
+from sqlalchemy import DateTime, Engine, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.core.db import is_sqlite_file, open_sqlite_connection, write_lock, write_transaction
+from app.core.db import PerSQLiteFile, open_sqlite_connection, write_lock, write_transaction
 from app.models import utcnow
 
 _SELECT = "SELECT id, label, revision FROM labels WHERE participant_id = :p AND clip = :c AND step = :s"
@@ -290,8 +289,7 @@ def _resolve(pairs: list) -> None:
             future.set_result(outcome)
 
 
-_WRITERS: weakref.WeakKeyDictionary[Engine, SQLiteLabelWriter] = weakref.WeakKeyDictionary()
-_WRITERS_LOCK = threading.Lock()
+_WRITERS = PerSQLiteFile(SQLiteLabelWriter)
 
 
 def sqlite_label_writer(engine: Engine) -> SQLiteLabelWriter | None:
@@ -299,21 +297,4 @@ def sqlite_label_writer(engine: Engine) -> SQLiteLabelWriter | None:
 
     It stops when the engine is disposed or garbage-collected.
     """
-    writer = _WRITERS.get(engine)
-    if writer is not None:
-        return writer
-    if not is_sqlite_file(engine):
-        return None
-    with _WRITERS_LOCK:
-        writer = _WRITERS.get(engine)
-        if writer is None:
-            writer = _WRITERS[engine] = SQLiteLabelWriter(engine)
-            event.listen(engine, "engine_disposed", _stop_writer)
-            weakref.finalize(engine, writer.close)
-    return writer
-
-
-def _stop_writer(engine: Engine) -> None:
-    writer = _WRITERS.pop(engine, None)
-    if writer is not None:
-        writer.close()
+    return _WRITERS.get(engine)

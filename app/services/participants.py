@@ -5,15 +5,14 @@ from __future__ import annotations
 import sqlite3
 import threading
 import uuid
-import weakref
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 
-from sqlalchemy import Engine, event, func, select, text, update
+from sqlalchemy import Engine, func, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.core.db import is_sqlite_file, open_sqlite_connection, write_lock, write_transaction
+from app.core.db import PerSQLiteFile, open_sqlite_connection, write_lock, write_transaction
 from app.core.security import completion_code, new_session_token, pseudonym, token_hash
 from app.models import Label, Participant, utcnow
 from app.services.labels import Unauthenticated
@@ -407,8 +406,7 @@ class SQLiteSessions:
             self._conn.close()
 
 
-_SQLITE_SESSIONS: weakref.WeakKeyDictionary[Engine, SQLiteSessions] = weakref.WeakKeyDictionary()
-_SQLITE_SESSIONS_LOCK = threading.Lock()
+_SQLITE_SESSIONS = PerSQLiteFile(SQLiteSessions)
 
 
 def sqlite_sessions(engine: Engine) -> SQLiteSessions | None:
@@ -416,19 +414,4 @@ def sqlite_sessions(engine: Engine) -> SQLiteSessions | None:
 
     Its connection closes when the engine is disposed or garbage-collected.
     """
-    sessions = _SQLITE_SESSIONS.get(engine)
-    if sessions is not None or not is_sqlite_file(engine):
-        return sessions
-    with _SQLITE_SESSIONS_LOCK:
-        sessions = _SQLITE_SESSIONS.get(engine)
-        if sessions is None:
-            sessions = _SQLITE_SESSIONS[engine] = SQLiteSessions(engine)
-            event.listen(engine, "engine_disposed", _close_sqlite_sessions)
-            weakref.finalize(engine, sessions.close)
-    return sessions
-
-
-def _close_sqlite_sessions(engine: Engine) -> None:
-    sessions = _SQLITE_SESSIONS.pop(engine, None)
-    if sessions is not None:
-        sessions.close()
+    return _SQLITE_SESSIONS.get(engine)

@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 
+from app.api.asgi import read_body, replay_receive, send_body, send_json
 from app.api.schemas import DAY_MS, LabelIn, LabelOut
 from app.core.security import token_hash
 from app.services.labels import LabelWrite, SessionSubmitted, Unauthenticated, save_label, sqlite_label_writer
@@ -39,24 +40,20 @@ class LabelRoute(APIRoute):
         writer = sqlite_label_writer(scope["app"].state.engine) if scope["method"] == "PUT" else None
         if writer is None:
             return await super().handle(scope, receive, send)
-        body, more = b"", True
-        while more:
-            message = await receive()
-            if message["type"] != "http.request":  # client gone: let FastAPI deal with it
-                return await super().handle(scope, _replay(body, message, receive), send)
-            body += message.get("body", b"")
-            more = message.get("more_body", False)
+        body, interrupted = await read_body(receive)
+        if interrupted is not None:  # client gone: let FastAPI deal with it
+            return await super().handle(scope, replay_receive(body, interrupted, receive), send)
         parsed = _parse_label_put(scope, body)
         if parsed is None:
-            return await super().handle(scope, _replay(body, None, receive), send)
+            return await super().handle(scope, replay_receive(body, None, receive), send)
         clip, step, label, response_ms, token = parsed
         rs: RunningStudy = scope["app"].state.running_study
         if (clip, step) not in rs.actions:
-            return await _send_json(send, 404, {"detail": f"clip {clip} has no step {step}"})
+            return await send_json(send, 404, {"detail": f"clip {clip} has no step {step}"})
         if label == "not_sure" and not rs.study.allow_not_sure:
-            return await _send_json(send, 422, {"detail": "this study does not offer 'not_sure'"})
+            return await send_json(send, 422, {"detail": "this study does not offer 'not_sure'"})
         if not token or len(token) > 128:
-            return await _send_json(send, 401, {"detail": UNAUTHENTICATED})
+            return await send_json(send, 401, {"detail": UNAUTHENTICATED})
         write = LabelWrite(token_hash(token), rs.study.id, clip, step, label, response_ms, None, None)
         revision = writer.save_now(write)
         if revision is None:
@@ -68,11 +65,11 @@ class LabelRoute(APIRoute):
             except (Unauthenticated, SessionSubmitted) as e:
                 revision = e
         if isinstance(revision, Unauthenticated):
-            return await _send_json(send, 401, {"detail": UNAUTHENTICATED})
+            return await send_json(send, 401, {"detail": UNAUTHENTICATED})
         if isinstance(revision, SessionSubmitted):
-            return await _send_json(send, 409, {"detail": SUBMITTED})
+            return await send_json(send, 409, {"detail": SUBMITTED})
         # the JSONResponse body, formatted directly (label is one of LABEL_VALUES: nothing to escape)
-        await _send(send, 200, b'{"clip":%d,"step":%d,"label":"%s","revision":%d}'
+        await send_body(send, 200, b'{"clip":%d,"step":%d,"label":"%s","revision":%d}'
                     % (clip, step, label.encode(), revision))
 
 
@@ -100,29 +97,6 @@ def _parse_label_put(scope, body: bytes) -> tuple[int, int, str, int, str | None
     if label not in LABEL_VALUES or type(response_ms) is not int or not 0 <= response_ms <= DAY_MS:
         return None
     return int(clip), int(step), label, response_ms, token
-
-
-def _replay(body: bytes, last_message, receive):
-    """A ``receive`` that first gives back the body already read (and the message after it)."""
-    pending = [{"type": "http.request", "body": body, "more_body": False}]
-    if last_message is not None:
-        pending = [{"type": "http.request", "body": body, "more_body": True}, last_message]
-
-    async def replay():
-        return pending.pop(0) if pending else await receive()
-
-    return replay
-
-
-async def _send_json(send, status: int, content: dict) -> None:
-    """What JSONResponse sends: compact UTF-8 JSON with its length."""
-    await _send(send, status, json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode())
-
-
-async def _send(send, status: int, body: bytes) -> None:
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-length", str(len(body)).encode()), (b"content-type", b"application/json")]})
-    await send({"type": "http.response.body", "body": body})
 
 
 router = APIRouter(prefix="/api/labels", tags=["labels"], route_class=LabelRoute)

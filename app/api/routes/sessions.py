@@ -7,7 +7,7 @@ from fastapi.routing import APIRoute
 from pydantic import ValidationError
 
 from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, RunningStudyDep
-from app.api.routes.labels import _replay, _send_json
+from app.api.asgi import read_body, replay_receive, send_json
 from app.api.schemas import CompleteOut, SessionCreate, SessionOut, SessionStarted, SubmittedOut
 from app.core.db import SessionDep
 from app.services.labels import Unauthenticated
@@ -52,21 +52,17 @@ class SessionRoute(APIRoute):
                 return await self._create(scope, receive, send, sessions, rs, content_type)
             outcome = sessions.progress(rs, token) if self.name == "read_session" else sessions.complete(rs, token)
         except Unauthenticated:
-            return await _send_json(send, 401, {"detail": UNAUTHENTICATED})
+            return await send_json(send, 401, {"detail": UNAUTHENTICATED})
         except SessionConflict as e:
-            return await _send_json(send, 409, {"detail": str(e)})
+            return await send_json(send, 409, {"detail": str(e)})
         if outcome is None:
             return await super().handle(scope, receive, send)
-        await _send_json(send, 200, outcome)
+        await send_json(send, 200, outcome)
 
     async def _create(self, scope, receive, send, sessions, rs: RunningStudy, content_type) -> None:
-        body, more = b"", True
-        while more:
-            message = await receive()
-            if message["type"] != "http.request":  # client gone: let FastAPI deal with it
-                return await super().handle(scope, _replay(body, message, receive), send)
-            body += message.get("body", b"")
-            more = message.get("more_body", False)
+        body, interrupted = await read_body(receive)
+        if interrupted is not None:  # client gone: let FastAPI deal with it
+            return await super().handle(scope, replay_receive(body, interrupted, receive), send)
         request = None
         if content_type == b"application/json":
             try:
@@ -74,15 +70,15 @@ class SessionRoute(APIRoute):
             except ValidationError:
                 pass
         if request is None:
-            return await super().handle(scope, _replay(body, None, receive), send)
+            return await super().handle(scope, replay_receive(body, None, receive), send)
         try:
             outcome = sessions.start(rs, request.platform, request.platform_ids())
         except PreviewForbidden as e:
-            return await _send_json(send, 403, {"detail": str(e)})
+            return await send_json(send, 403, {"detail": str(e)})
         if outcome is None:
-            return await super().handle(scope, _replay(body, None, receive), send)
+            return await super().handle(scope, replay_receive(body, None, receive), send)
         started, created = outcome
-        await _send_json(send, 201 if created else 200, started)
+        await send_json(send, 201 if created else 200, started)
 
 
 router = APIRouter(prefix="/api", tags=["sessions"], route_class=SessionRoute)
