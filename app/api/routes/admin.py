@@ -35,8 +35,7 @@ def dashboard(request: Request, db: SessionDep, rs: RunningStudyDep, settings: S
     participants = export_participant_rows(db, include_debug=include_debug, abandon_minutes=minutes)
     labels = export_label_rows(db, include_debug=include_debug, abandon_minutes=minutes)
     figures = dashboard_figures(rs, participants, labels)
-    # REPLAY PANEL: templates/admin/dashboard.html includes templates/admin/_replay.html
-    # when that partial exists (owned by the replay router, app/api/routes/replay.py).
-    # Add whatever context it needs to this dict.
+    # The replay panel (templates/admin/_replay.html) gets its data from the Jinja global
+    # replay_panel(request) that app/api/routes/replay.py registers.
     context = {"study": rs.study, "figures": figures, "include_debug": include_debug, "abandon_minutes": minutes}
     return templates.TemplateResponse(request=request, name="admin/dashboard.html", context=context)
