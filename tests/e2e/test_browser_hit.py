@@ -8,11 +8,7 @@ externalSubmit form. The participant uses the keyboard only.
 
 from __future__ import annotations
 
-import os
-import socket
 import sqlite3
-import subprocess
-import sys
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -24,18 +20,14 @@ import pytest
 from playwright.sync_api import expect, sync_playwright
 
 from pipeline.study import load_study
+from tests.live_server import LiveServer
+from tests.pg import free_port
 
 pytestmark = pytest.mark.browser
 
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--no-first-run"]
 ASSIGNMENT, HIT, WORKER = "ASSIGN-E2E-1", "HIT-E2E-1", "WORKER-E2E-1"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class SubmitCapture(BaseHTTPRequestHandler):
@@ -80,34 +72,11 @@ def capture():
 def server(tmp_path):
     data_dir = tmp_path / "data"
     render_media(data_dir / "media")
-    port = free_port()
-    env = {**os.environ, "DATA_DIR": str(data_dir), "ADMIN_TOKEN": "e2e-admin-token-0123456789",
-           "ENVIRONMENT": "development"}
+    env = {"DATA_DIR": str(data_dir), "ADMIN_TOKEN": "e2e-admin-token-0123456789", "ENVIRONMENT": "development"}
     for name in ("DATABASE_URL", "MEDIA_DIR", "STUDY_FILE", "ONE_SESSION_PER_WORKER"):
-        env.pop(name, None)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port), "--no-render"],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(f"{base}/api/study", timeout=1).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise AssertionError(f"server did not start: {proc.stdout.read()}")
-        time.sleep(0.2)
-    yield base, data_dir / "clear_study.sqlite"
-    proc.terminate()
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+        env[name] = ""
+    with LiveServer(tmp_path / "server.log", env) as live:
+        yield live.url, data_dir / "clear_study.sqlite"
 
 
 def rows(db_path: Path, sql: str) -> list[tuple]:
