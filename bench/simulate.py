@@ -9,9 +9,13 @@
   episodes, 15×15) through pipeline.experiment.run_sweep: wall time,
   agent-steps/s, peak RSS of this process and of its (reaped) worker processes.
 - ratio: per run-episode time of the plain reference (pipeline.reference, one
-  run per call, sklearn MultinomialNB) against the batched engine on the same
-  configuration (the paper's seven learners, distractor (0,0), 15×15), the
-  reference on few runs, the engine on many.
+  run per call, sklearn MultinomialNB) against the batched engine with each
+  kernel on the same configuration (the paper's seven learners, distractor
+  (0,0), 15×15, 750 episodes). The reference runs 1 run per learner and the
+  engine 100 runs per learner in one call. Each timing is the best of
+  --repeats, taken in turn so that all three see the same machine. The
+  kernel's compile or cache load happens before the timing and is printed on
+  its own line.
 - big: peak RSS of a 50×50 sweep of 100 runs (all six placements × seven
   learners, few episodes: memory is set by the state tables, not the length).
 """
@@ -56,7 +60,7 @@ def _sweep(grid: int, runs: int, episodes: int, jobs: int, label: str) -> None:
     print(f"  peak RSS         {max(own, children):,.0f} MB (main {own:,.0f} MB, largest worker {children:,.0f} MB)")
 
 
-def _ratio(reference_episodes: int, batched_runs: int) -> None:
+def _ratio(reference_episodes: int, batched_runs: int, repeats: int) -> None:
     from pipeline.engine import AgentSpec, run_batch
     from pipeline.reference import run_reference
     from pipeline.task import ReachTask
@@ -65,17 +69,27 @@ def _ratio(reference_episodes: int, batched_runs: int) -> None:
     task = ReachTask(grid=15, distractor=(0, 0))
     agents = [AgentSpec("q"), AgentSpec("clear")] + [AgentSpec("ps", C=c) for c in (0.1, 0.25, 0.75, 0.9, static_p_star(task))]
     start = time.perf_counter()
-    for agent in agents:
-        run_reference(task, agent, episodes=reference_episodes, seed=0, run=0)
-    reference = (time.perf_counter() - start) / (len(agents) * reference_episodes)
-    start = time.perf_counter()
-    run_batch(task, agents, runs=batched_runs, episodes=reference_episodes, seed=0)
-    batched = (time.perf_counter() - start) / (len(agents) * batched_runs * reference_episodes)
-    print(f"ratio: the paper's 7 learners, 15x15, distractor (0,0), {reference_episodes} episodes; "
+    run_batch(task, agents, runs=1, episodes=1, seed=0)  # compiles the kernel, or loads it from numba's cache
+    first_call = time.perf_counter() - start
+    best = {name: float("inf") for name in ("reference", "numba", "numpy")}  # seconds per run-episode
+    for _ in range(repeats):  # best of `repeats` for each, interleaved so that both see the same machine
+        start = time.perf_counter()
+        for agent in agents:
+            run_reference(task, agent, episodes=reference_episodes, seed=0, run=0)
+        best["reference"] = min(best["reference"], (time.perf_counter() - start) / (len(agents) * reference_episodes))
+        for kernel in ("numba", "numpy"):
+            start = time.perf_counter()
+            run_batch(task, agents, runs=batched_runs, episodes=reference_episodes, seed=0, kernel=kernel)
+            best[kernel] = min(best[kernel], (time.perf_counter() - start) / (len(agents) * batched_runs * reference_episodes))
+    steps = 2 * task.grid
+    print(f"ratio: the paper's 7 learners, 15x15, distractor (0,0), {reference_episodes} episodes, best of {repeats}; "
           f"reference 1 run per learner, batched {batched_runs} runs per learner in one call")
-    print(f"  reference        {reference * 1e3:.2f} ms per run-episode")
-    print(f"  batched          {batched * 1e3:.4f} ms per run-episode")
-    print(f"  speed-up         {reference / batched:,.0f}x per run")
+    print(f"  first call       {first_call:.2f} s (numba compiling the kernel, or loading it from its cache)")
+    print(f"  reference        {best['reference'] * 1e3:.3f} ms per run-episode")
+    for kernel in ("numba", "numpy"):
+        per_step = best[kernel] / steps * 1e6
+        print(f"  batched {kernel:<6}   {best[kernel] * 1e3:.4f} ms per run-episode ({per_step:.3f} us per agent-step), "
+              f"speed-up {best['reference'] / best[kernel]:,.0f}x per run")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -85,19 +99,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--episodes", type=int, default=750, help="episodes of the full sweep (default 750)")
     parser.add_argument("--big-episodes", type=int, default=10, help="episodes of the 50x50 sweep (default 10)")
-    parser.add_argument("--ratio-episodes", type=int, default=30, help="episodes of the speed-ratio runs (default 30)")
+    parser.add_argument("--ratio-episodes", type=int, default=750, help="episodes of the speed-ratio runs (default 750)")
+    parser.add_argument("--repeats", type=int, default=3, help="the ratio's timings are the best of this many (default 3)")
     args = parser.parse_args(argv)
     if args.part == "all":
         # a fresh process per measurement, so each peak RSS is its own
         for part in ("sweep", "ratio", "big"):
             forwarded = [f"--jobs={args.jobs}", f"--runs={args.runs}", f"--episodes={args.episodes}",
-                         f"--big-episodes={args.big_episodes}", f"--ratio-episodes={args.ratio_episodes}"]
+                         f"--big-episodes={args.big_episodes}", f"--ratio-episodes={args.ratio_episodes}",
+                         f"--repeats={args.repeats}"]
             subprocess.run([sys.executable, __file__, f"--part={part}", *forwarded], check=True)
         return 0
     if args.part == "sweep":
         _sweep(15, args.runs, args.episodes, args.jobs, "full sweep")
     elif args.part == "ratio":
-        _ratio(args.ratio_episodes, args.runs)
+        _ratio(args.ratio_episodes, args.runs, args.repeats)
     else:
         _sweep(50, args.runs, args.big_episodes, args.jobs, "50x50 sweep")
     return 0

@@ -175,7 +175,9 @@ def log_likelihood_tables(model, grid: int, n_actions: int,
     An untrained model's prior (NaN) is taken as 0; its rows mean nothing.
     """
     log_prob = model.feature_log_prob_
-    prior = np.nan_to_num(model.class_log_prior_, nan=0.0)[:, None, :]
+    # np.nan_to_num(prior, nan=0.0), in two cheap operations: NaN -> 0, -inf -> the most negative float
+    prior = model.class_log_prior_
+    prior = np.where(np.isnan(prior), 0.0, np.maximum(prior, -np.finfo(np.float64).max))[:, None, :]
     if features == "onehot":
         by_x = log_prob[:, :, :grid].transpose(0, 2, 1) + prior
         by_y = log_prob[:, :, grid:2 * grid].transpose(0, 2, 1)

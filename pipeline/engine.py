@@ -1,8 +1,11 @@
 """The batched engine: many runs of many learners on one task, advanced in lockstep.
 
 Every (agent, run) pair is one row of a batch of R = n_agents × runs rows. Each row
-owns a Q table, a feedback table Δ and (for CLEAR) a naive Bayes model; one numpy
-operation per step advances all rows, so there is no Python loop over runs. State is
+owns a Q table, a feedback table Δ and (for CLEAR) a naive Bayes model. Every row runs
+episode e before any row starts e + 1, and CLEAR trains all its rows between episodes.
+Within an episode, the compiled kernel (:mod:`pipeline.kernel`, the default) advances
+the rows one after another. The numpy kernel instead advances all rows with one numpy
+operation per step. Neither has a Python loop over runs. State is
 O(R × S × A): one table line per row and state holding Q, V and Δ (128 bytes for 9
 actions, about 14 bytes per row, state and action); callers bound memory by passing
 fewer runs per call and ``first_run`` to continue the same random streams.
@@ -33,6 +36,9 @@ from pipeline.task import ReachTask
 from pipeline.teacher import FEEDBACK_RATE, teacher_feedback, true_feedback
 
 AGENT_KINDS = ("q", "ps", "clear")
+KERNELS = ("numba", "numpy")
+"""How :func:`run_batch` advances an episode: "numba" (default) runs the compiled kernel of
+:mod:`pipeline.kernel`; "numpy" runs the same steps as whole-batch numpy operations."""
 
 
 @dataclass(frozen=True)
@@ -110,8 +116,10 @@ class _ClearRows:
     line i·S + s) and ``by_action`` ``(K, A, n)``.
     """
 
-    def __init__(self, configs: list[CLEARConfig], task: ReachTask, logit_c: np.ndarray) -> None:
+    def __init__(self, configs: list[CLEARConfig], task: ReachTask, logit_c: np.ndarray,
+                 kernel: str = "numpy") -> None:
         n = len(configs)
+        self.kernel = kernel
         self.groups: list[tuple[slice, str, BatchedMultinomialNB]] = []
         start = 0
         while start < n:
@@ -147,6 +155,7 @@ class _ClearRows:
         for _, features, _ in self.groups:
             index, value = encode_sparse(pair_cells, pair_actions, task.grid, features)
             self.samples.append((np.ascontiguousarray(index), None if features == "onehot" else value))
+        self._ones = np.ones((task.n_states * task.n_actions, 3))
         n_classes = len(CLEAR_CLASSES)
         self.by_state = np.empty((n_classes, n * task.n_states))
         self.by_action = np.empty((n_classes, task.n_actions, n))
@@ -207,6 +216,9 @@ class _ClearRows:
         ``episode`` counts from 1; ``pairs`` ``(n, T)``: s_t·A + a_t; ``valid`` ``(n, T)``:
         whether step t was taken (False after the goal with ``end_at_goal``).
         """
+        if self.kernel == "numba":
+            self._end_episode_compiled(task, episode, episodes, returns, pairs, valid)
+            return
         label = episode_label(returns, self.r_max, self.r_min, episode, episodes)
         best_flat = self.best_pairs.reshape(-1)
         pair_cells = pairs + self.pair_offset  # (row, pair) in best_flat
@@ -240,6 +252,21 @@ class _ClearRows:
         self.r_min = np.minimum(self.r_min, returns)
         self._refresh(task)
 
+    def _end_episode_compiled(self, task: ReachTask, episode: int, episodes: int, returns: np.ndarray,
+                              pairs: np.ndarray, valid: np.ndarray) -> None:
+        """:meth:`end_episode` with the labelling, counting and traj_m update compiled
+        (pipeline.kernel); the counts are integer sums, so they are the same whatever the order."""
+        from pipeline.kernel import clear_train, clear_update_best
+
+        for (rows, _, model), (sample_feature, sample_value) in zip(self.groups, self.samples):
+            clear_train(episode, episodes, rows.start, returns, self.r_max, self.r_min, self.best_pairs,
+                        self.skip_first, pairs, valid, sample_feature,
+                        self._ones if sample_value is None else sample_value, model.feature_count_,
+                        model.class_count_)
+            model.update_log_probs()
+        clear_update_best(returns, self.r_max, self.r_min, self.best_pairs, pairs, valid)
+        self._refresh(task)
+
 
 def _line_width(n_actions: int) -> int:
     """Float64 slots per table line: Q (A), V (1) and Δ (A int32 = ⌈A/2⌉ slots), rounded up
@@ -268,13 +295,18 @@ def _same_for_all(values: np.ndarray) -> np.ndarray | float:
 
 def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes: int, seed: int,
               feedback_rate: float = FEEDBACK_RATE, first_run: int = 0,
-              progress: Callable[[int], None] | None = None) -> BatchResult:
+              progress: Callable[[int], None] | None = None, kernel: str = "numba") -> BatchResult:
     """Run ``runs`` runs (numbered ``first_run`` ...) of every agent on ``task``, in lockstep.
 
     ``progress``, if given, is called with 1 after every episode. Deterministic given the
-    arguments; no global random state is used.
+    arguments; no global random state is used. ``kernel`` (:data:`KERNELS`) chooses how
+    an episode is advanced. The two kernels give the same results; this is tested on
+    small tasks and was checked on the paper's full sweep, where the files were
+    byte-identical. "numba" (the default) runs :func:`pipeline.kernel.run_episode`, row
+    after row. "numpy" runs the steps below as whole-batch numpy operations and needs no
+    compiler.
 
-    Each step does, for all rows at once, what :mod:`pipeline.reference` does for one:
+    With ``kernel="numpy"``, each step does, for all rows at once, what :mod:`pipeline.reference` does for one:
     Pr_p from Q and log Pr_c (the formulas of :mod:`pipeline.policy`, with the same
     floating-point operations), inverse-CDF sampling, the transition, the teacher's
     feedback and the Q update. Work is done only where it changes something: Q-learning
@@ -292,6 +324,8 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
         raise ValueError(f"runs and episodes must be at least 1, got {runs} and {episodes}")
     if not 0.0 <= feedback_rate <= 1.0:
         raise ValueError(f"feedback_rate must be in [0, 1], got {feedback_rate}")
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
 
     # Rows are grouped by agent: CLEAR agents first (grouped by feature encoding), then
     # Policy Shaping, then Q-learning. The first two ("told" rows) use Δ; Q-learning
@@ -346,7 +380,36 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
         log_pc_lookup = feedback_log_probs(np.arange(-max_delta, max_delta + 1.0)[None, :],
                                            trusts[:, None]).ravel()
         lookup_base = trust_index * (2 * max_delta + 1) + max_delta
-    clear = _ClearRows([spec.clear for spec in row_spec[:n_clear]], task, logit_c[:n_clear]) if n_clear else None
+    clear = _ClearRows([spec.clear for spec in row_spec[:n_clear]], task, logit_c[:n_clear],
+                       kernel) if n_clear else None
+    if kernel == "numba":
+        from pipeline.kernel import run_episode
+
+        # The kernel takes every setting per row and typed arrays even where a group is empty.
+        delta32 = table.view(np.int32)  # Δ(s, a) of line l at [l, delta_offset + a]
+        row_tau = np.broadcast_to(tau, n_rows).astype(np.float64)
+        row_alpha = np.broadcast_to(alpha, n_rows).astype(np.float64)
+        row_gamma = np.broadcast_to(gamma, n_rows).astype(np.float64)
+        # log Pr_c(Δ) of every reachable integer Δ, per distinct C of the told rows (Policy
+        # Shaping and CLEAR), as for the numpy step; told row i's Δ = 0 is at told_base[i].
+        told_trusts, told_index = np.unique(logit_c[:n_told], return_inverse=True)
+        told_max_delta = episodes * T
+        told_lookup = feedback_log_probs(np.arange(-told_max_delta, told_max_delta + 1.0)[None, :],
+                                         told_trusts[:, None]).ravel() if n_told else np.zeros(1)
+        told_base = (told_index * (2 * told_max_delta + 1) + told_max_delta).astype(np.intp)
+        # CLEAR's per-state predictions, valid for the episode they were computed in.
+        cached_in = np.full(n_clear * S, -1, dtype=np.int64)
+        cached_sign = np.zeros(n_clear * S * A, dtype=np.int64)
+        cached_log_pc0 = np.full(n_clear * S * A, np.nan)
+        n_classes = len(CLEAR_CLASSES)
+        by_state, by_action = np.zeros((n_classes, 0)), np.zeros((n_classes, A, 0))
+        clear_trained = keep_untrained = np.zeros(0, dtype=bool)
+        add_scale, add_by_division, clear_logit_c = np.zeros(0), False, np.zeros(0)
+        if clear is not None:
+            keep_untrained = clear.keep_untrained
+            add_scale = np.broadcast_to(clear.add_scale, n_clear).astype(np.float64)
+            add_by_division = clear.scale_by_division
+            clear_logit_c = np.ascontiguousarray(clear.logit_c, dtype=np.float64)
 
     # Row i of the batch is run first_run + i % runs of its agent.
     keys = [agents[i].stream_key for i in order]
@@ -387,103 +450,119 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
             count = min(block, episodes - episode)
             for i, stream in enumerate(streams):
                 stream.random(out=drawn[i, :count * draws_per_episode])
-        np.copyto(u, drawn[:, b * draws_per_episode:(b + 1) * draws_per_episode].T)
-        s = traj_states[0]
-        s[:] = starts[np.minimum((u[0] * starts.size).astype(np.int64), starts.size - 1)]
-        gives = u[2::2] < feedback_rate  # (T, rows): does the teacher speak at step t
-        if task.end_at_goal:
-            active = np.ones(n_rows, dtype=bool)
-        lines = row_lines + s
-        line_starts = lines * width
-        for t in range(T):
-            np.take(table, lines, axis=0, out=gathered, mode="clip")
-            np.copyto(q_s, gathered[:, :A].T)
-            # Boltzmann: (Q - max Q)/τ, the maximum being V (policy.boltzmann_log_weights).
-            np.subtract(q_s, gathered_v, out=log_w)
-            log_w /= tau
-            if n_told:
-                # Pr_p ∝ Pr_q·Pr_c in log space, each part shifted to a maximum of 0
-                # (policy.policy_shaping_log_weights, operation for operation). For
-                # Q-learning rows log Pr_c is the same for every action, so both shifts
-                # leave their log weights unchanged and are skipped.
-                if n_ps:
-                    np.add(gathered_delta[:, n_clear:], lookup_base, out=lookup_index)
-                    np.take(log_pc_lookup, lookup_index, out=lpc_ps, mode="clip")
-                    lpc_s[:, n_clear:] = lpc_ps
-                if clear is not None:
-                    clear.log_feedback_weights(lines[:n_clear], gathered_delta[:, :n_clear], lpc_s[:, :n_clear])
-                np.max(lpc_s, axis=0, out=lpc_max)
-                if can_rule_out and np.isneginf(lpc_max).any():
-                    ruled_out = np.isneginf(lpc_max)
-                    lpc_s[:, ruled_out] = 0.0
-                    lpc_max[ruled_out] = 0.0
-                lpc_s -= lpc_max
-                told_w = log_w[:, :n_told]
-                told_w += lpc_s
-                np.max(told_w, axis=0, out=told_max)
-                told_w -= told_max
-            # Inverse-CDF sampling (policy.sample_from_log_weights). The last cumulative
-            # weight is the total, which always exceeds u·total, so it is not compared.
-            cumulative = np.exp(log_w, out=log_w)
-            for k in range(1, A):  # = np.cumsum(axis=0), same additions, several times faster
-                np.add(cumulative[k - 1], cumulative[k], out=cumulative[k])
-            threshold = u[1 + 2 * t] * cumulative[-1]
-            np.less_equal(cumulative[:-1], threshold, out=below)
-            a = np.add.reduce(below, axis=0, dtype=np.intp, out=traj_actions[t])
-
-            pair = np.multiply(s, A, out=traj_pairs[t])
-            pair += a
-            s_next = np.take(next_state, pair, out=traj_states[t + 1], mode="clip")
-            r = np.take(reward_of_pair, pair, out=traj_rewards[t], mode="clip")
-            cell = line_starts + a  # Q(s, a) in table_flat
-            # The teacher speaks with probability feedback_rate; Δ follows. Rows without
-            # feedback add 0, which avoids compressing the batch to the rows that got feedback.
-            give = gives[t]
-            if task.end_at_goal:
-                give &= active
-            if n_told:
-                told_cell = cell[:n_told] + line_starts[:n_told]  # Δ(s, a) in delta_flat
-                feedback = np.take(teacher, pair[:n_told], mode="clip")
-                feedback *= give[:n_told]
-                feedback += np.take(delta_flat, told_cell, mode="clip")
-                delta_flat[told_cell] = feedback
-            # Q-learning; V[s'] is read before V[s] is rewritten (s' may equal s).
-            next_lines = row_lines + s_next
-            next_starts = next_lines * width
-            bootstrap = np.take(v_flat, next_starts, mode="clip")
-            if task.end_at_goal:
-                terminal = s_next == goal
-                target = np.where(terminal, r, r + gamma * bootstrap)
+        if kernel == "numba":
+            if isinstance(tau, float):
+                row_tau.fill(tau)
             else:
-                bootstrap *= gamma
-                target = np.add(r, bootstrap, out=bootstrap)
-            entry = a * n_rows
-            entry += column_of
-            q_sa = np.take(q_s_flat, entry, mode="clip")
-            target -= q_sa
-            target *= alpha
-            updated = np.add(q_sa, target, out=target)
+                row_tau = tau
+            if clear is not None:
+                by_state, by_action, clear_trained = clear.by_state, clear.by_action, clear.trained
+            run_episode(episode, drawn, b * draws_per_episode, starts, feedback_rate,
+                        table, delta32, delta_offset, S, A, n_told, n_clear, next_state, reward_of_pair,
+                        teacher, agrees, goal, task.end_at_goal, row_tau, row_alpha, row_gamma,
+                        told_lookup, told_base, by_state, by_action, clear_trained, keep_untrained,
+                        add_scale, add_by_division, clear_logit_c, cached_in, cached_sign, cached_log_pc0,
+                        traj_states, traj_actions, traj_pairs, traj_valid, returns, given, agreeing)
+        else:
+            np.copyto(u, drawn[:, b * draws_per_episode:(b + 1) * draws_per_episode].T)
+            s = traj_states[0]
+            s[:] = starts[np.minimum((u[0] * starts.size).astype(np.int64), starts.size - 1)]
+            gives = u[2::2] < feedback_rate  # (T, rows): does the teacher speak at step t
             if task.end_at_goal:
-                updated = np.where(active, updated, q_sa)
-            table_flat[cell] = updated
-            q_s_flat[entry] = updated
-            np.max(q_s, axis=0, out=v_s)
-            v_flat[line_starts] = v_s
+                active = np.ones(n_rows, dtype=bool)
+            lines = row_lines + s
+            line_starts = lines * width
+            for t in range(T):
+                np.take(table, lines, axis=0, out=gathered, mode="clip")
+                np.copyto(q_s, gathered[:, :A].T)
+                # Boltzmann: (Q - max Q)/τ, the maximum being V (policy.boltzmann_log_weights).
+                np.subtract(q_s, gathered_v, out=log_w)
+                log_w /= tau
+                if n_told:
+                    # Pr_p ∝ Pr_q·Pr_c in log space, each part shifted to a maximum of 0
+                    # (policy.policy_shaping_log_weights, operation for operation). For
+                    # Q-learning rows log Pr_c is the same for every action, so both shifts
+                    # leave their log weights unchanged and are skipped.
+                    if n_ps:
+                        np.add(gathered_delta[:, n_clear:], lookup_base, out=lookup_index)
+                        np.take(log_pc_lookup, lookup_index, out=lpc_ps, mode="clip")
+                        lpc_s[:, n_clear:] = lpc_ps
+                    if clear is not None:
+                        clear.log_feedback_weights(lines[:n_clear], gathered_delta[:, :n_clear], lpc_s[:, :n_clear])
+                    np.max(lpc_s, axis=0, out=lpc_max)
+                    if can_rule_out and np.isneginf(lpc_max).any():
+                        ruled_out = np.isneginf(lpc_max)
+                        lpc_s[:, ruled_out] = 0.0
+                        lpc_max[ruled_out] = 0.0
+                    lpc_s -= lpc_max
+                    told_w = log_w[:, :n_told]
+                    told_w += lpc_s
+                    np.max(told_w, axis=0, out=told_max)
+                    told_w -= told_max
+                # Inverse-CDF sampling (policy.sample_from_log_weights). The last cumulative
+                # weight is the total, which always exceeds u·total, so it is not compared.
+                cumulative = np.exp(log_w, out=log_w)
+                for k in range(1, A):  # = np.cumsum(axis=0), same additions, several times faster
+                    np.add(cumulative[k - 1], cumulative[k], out=cumulative[k])
+                threshold = u[1 + 2 * t] * cumulative[-1]
+                np.less_equal(cumulative[:-1], threshold, out=below)
+                a = np.add.reduce(below, axis=0, dtype=np.intp, out=traj_actions[t])
 
+                pair = np.multiply(s, A, out=traj_pairs[t])
+                pair += a
+                s_next = np.take(next_state, pair, out=traj_states[t + 1], mode="clip")
+                r = np.take(reward_of_pair, pair, out=traj_rewards[t], mode="clip")
+                cell = line_starts + a  # Q(s, a) in table_flat
+                # The teacher speaks with probability feedback_rate; Δ follows. Rows without
+                # feedback add 0, which avoids compressing the batch to the rows that got feedback.
+                give = gives[t]
+                if task.end_at_goal:
+                    give &= active
+                if n_told:
+                    told_cell = cell[:n_told] + line_starts[:n_told]  # Δ(s, a) in delta_flat
+                    feedback = np.take(teacher, pair[:n_told], mode="clip")
+                    feedback *= give[:n_told]
+                    feedback += np.take(delta_flat, told_cell, mode="clip")
+                    # np.put, not delta_flat[...] = : item assignment into this offset int32 view
+                    # takes a slow path (about 7x slower here); the values written are the same.
+                    np.put(delta_flat, told_cell, feedback, mode="clip")
+                # Q-learning; V[s'] is read before V[s] is rewritten (s' may equal s).
+                next_lines = row_lines + s_next
+                next_starts = next_lines * width
+                bootstrap = np.take(v_flat, next_starts, mode="clip")
+                if task.end_at_goal:
+                    terminal = s_next == goal
+                    target = np.where(terminal, r, r + gamma * bootstrap)
+                else:
+                    bootstrap *= gamma
+                    target = np.add(r, bootstrap, out=bootstrap)
+                entry = a * n_rows
+                entry += column_of
+                q_sa = np.take(q_s_flat, entry, mode="clip")
+                target -= q_sa
+                target *= alpha
+                updated = np.add(q_sa, target, out=target)
+                if task.end_at_goal:
+                    updated = np.where(active, updated, q_sa)
+                table_flat[cell] = updated
+                q_s_flat[entry] = updated
+                np.max(q_s, axis=0, out=v_s)
+                v_flat[line_starts] = v_s
+
+                if task.end_at_goal:
+                    traj_valid[t] = active
+                    np.copyto(s_next, np.where(active, s_next, s))
+                    active &= ~terminal
+                    lines = row_lines + s_next
+                    line_starts = lines * width
+                else:
+                    lines, line_starts = next_lines, next_starts
+                s = s_next
             if task.end_at_goal:
-                traj_valid[t] = active
-                np.copyto(s_next, np.where(active, s_next, s))
-                active &= ~terminal
-                lines = row_lines + s_next
-                line_starts = lines * width
-            else:
-                lines, line_starts = next_lines, next_starts
-            s = s_next
-        if task.end_at_goal:
-            traj_rewards *= traj_valid  # steps after the goal add nothing (r·0 = 0; rewards are finite)
-        np.add.reduce(traj_rewards, axis=0, out=returns[:, episode], initial=0.0)
-        given += gives.sum(axis=0)
-        agreeing += (gives & agrees[traj_pairs]).sum(axis=0)
+                traj_rewards *= traj_valid  # steps after the goal add nothing (r·0 = 0; rewards are finite)
+            np.add.reduce(traj_rewards, axis=0, out=returns[:, episode], initial=0.0)
+            given += gives.sum(axis=0)
+            agreeing += (gives & agrees[traj_pairs]).sum(axis=0)
         if isinstance(tau, float):
             tau *= tau_decay
         else:

@@ -183,6 +183,9 @@ class SweepConfig:
     """CLEAR's interpretation options (see pipeline.clear)."""
     chunk_runs: int = CHUNK_RUNS
     """Runs per engine call; bounds memory and sets the unit of parallel work (results do not depend on it)."""
+    kernel: str = "numba"
+    """How the engine advances an episode (pipeline.engine.KERNELS): "numba", the compiled
+    kernel, or "numpy", whole-batch numpy operations; both give the reference's curves."""
 
     def __post_init__(self) -> None:
         if self.grid < 2:
@@ -193,6 +196,8 @@ class SweepConfig:
             raise ValueError(f"--episodes must be at least 2 (the AUC needs two points), got {self.episodes}")
         if self.chunk_runs < 1:
             raise ValueError(f"chunk_runs must be at least 1, got {self.chunk_runs}")
+        if self.kernel not in ("numba", "numpy"):
+            raise ValueError(f"--kernel must be numba or numpy, got {self.kernel!r}")
         if not 0.0 <= self.feedback_rate <= 1.0:
             raise ValueError(f"feedback rate {self.feedback_rate} is outside [0, 1]")
         if not self.placements:
@@ -298,6 +303,7 @@ def run_chunk(config: SweepConfig, chunk: _Chunk) -> tuple[_Chunk, np.ndarray, n
         seed=placement_seed(config.seed, chunk.placement),
         feedback_rate=config.feedback_rate,
         first_run=chunk.first_run,
+        kernel=config.kernel,
     )
     return (chunk, np.asarray(result.returns, dtype=np.float64),
             np.asarray(result.feedback_given).sum(axis=1), np.asarray(result.feedback_agreeing).sum(axis=1))
@@ -415,7 +421,8 @@ def run_sweep(
 # --- outputs --------------------------------------------------------------------------------
 
 #: Packages whose versions are recorded in every summary.json.
-RECORDED_PACKAGES: tuple[str, ...] = ("numpy", "scipy", "scikit-learn", "matplotlib", "joblib", "clear-study")
+RECORDED_PACKAGES: tuple[str, ...] = ("numpy", "scipy", "scikit-learn", "numba", "llvmlite", "matplotlib", "joblib",
+                                      "clear-study")
 
 
 def package_versions() -> dict[str, str]:

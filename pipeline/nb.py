@@ -40,7 +40,7 @@ class BatchedMultinomialNB:
         self.classes_ = np.arange(self.n_classes)
         self.class_count_ = np.zeros((self.n_models, self.n_classes))
         self.feature_count_ = np.zeros((self.n_models, self.n_classes, self.n_features))
-        self._update()
+        self.update_log_probs()
 
     @classmethod
     def from_counts(cls, class_count: np.ndarray, feature_count: np.ndarray,
@@ -51,7 +51,7 @@ class BatchedMultinomialNB:
         model = cls(r, f, alpha, n_classes=k)
         model.class_count_ = np.array(class_count, dtype=np.float64).reshape(r, k)
         model.feature_count_ = feature_count.copy()
-        model._update()
+        model.update_log_probs()
         return model
 
     @property
@@ -59,7 +59,8 @@ class BatchedMultinomialNB:
         """``(R,)`` bool: whether each model has received at least one sample of positive weight."""
         return self.class_count_.sum(axis=1) > 0
 
-    def _update(self) -> None:
+    def update_log_probs(self) -> None:
+        """Recompute the log probabilities from the counts (after changing the counts in place)."""
         smoothed_fc = self.feature_count_ + self._alpha
         smoothed_cc = smoothed_fc.sum(axis=2)
         self.feature_log_prob_ = np.log(smoothed_fc) - np.log(smoothed_cc[:, :, None])
@@ -99,7 +100,7 @@ class BatchedMultinomialNB:
         weighted_labels = (y[..., None] == self.classes_) * weight[..., None]
         self.feature_count_ += np.einsum("rnk,rnf->rkf", weighted_labels, X)
         self.class_count_ += weighted_labels.sum(axis=1)
-        self._update()
+        self.update_log_probs()
         return self
 
     def add_counts(self, class_count: np.ndarray, feature_count: np.ndarray) -> BatchedMultinomialNB:
@@ -108,7 +109,7 @@ class BatchedMultinomialNB:
         per class, exactly what :meth:`partial_fit` would add for them."""
         self.class_count_ += class_count
         self.feature_count_ += feature_count
-        self._update()
+        self.update_log_probs()
         return self
 
     def partial_fit_sparse(self, feature_index: np.ndarray, feature_value: np.ndarray,
@@ -131,7 +132,7 @@ class BatchedMultinomialNB:
         self.class_count_ += np.bincount(
             flat_class, weights=weight.ravel(), minlength=self.class_count_.size
         ).reshape(self.class_count_.shape)
-        self._update()
+        self.update_log_probs()
         return self
 
     def joint_log_likelihood(self, X: np.ndarray) -> np.ndarray:

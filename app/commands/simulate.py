@@ -32,6 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="joblib backend: loky (local processes, default); dask (DASK_SCHEDULER_ADDRESS or the current "
         "client); ray (RAY_ADDRESS or 'auto')",
     )
+    parser.add_argument(
+        "--kernel",
+        default="numba",
+        choices=("numba", "numpy"),
+        help="engine kernel: numba (compiled, default) or numpy (whole-batch numpy operations); same curves",
+    )
     add_clear_options(parser)
 
 
@@ -81,6 +87,7 @@ def sweep_config_from(args: argparse.Namespace):
         feedback_rate=args.feedback_rate,
         end_at_goal=args.end_at_goal,
         clear=clear,
+        kernel=args.kernel,
     )
 
 

@@ -87,7 +87,11 @@ def open_sqlite_connection(engine: Engine, *, busy_timeout_ms: int = 30000) -> s
     """
     connection = sqlite3.connect(engine.url.database, timeout=busy_timeout_ms / 1000, check_same_thread=False,
                                  isolation_level=None)
-    _apply_sqlite_pragmas(connection, _SQLITE_SYNCHRONOUS.get(engine, "FULL"), busy_timeout_ms=busy_timeout_ms)
+    try:
+        _apply_sqlite_pragmas(connection, _SQLITE_SYNCHRONOUS.get(engine, "FULL"), busy_timeout_ms=busy_timeout_ms)
+    except BaseException:
+        connection.close()
+        raise
     return connection
 
 
@@ -144,15 +148,18 @@ class WalCheckpointer:
         event.listen(engine, "engine_disposed", lambda _engine: self.stop())
 
     def _run(self) -> None:
-        connection = open_sqlite_connection(self._engine, busy_timeout_ms=0)
+        connection: sqlite3.Connection | None = None
         try:
             while not self._stop.wait(self._interval_s):
                 try:
+                    if connection is None:  # opened here, so that a locked file at start-up is retried too
+                        connection = open_sqlite_connection(self._engine, busy_timeout_ms=0)
                     connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
                 except sqlite3.OperationalError:  # busy or locked: try again next time
                     pass
         finally:
-            connection.close()
+            if connection is not None:
+                connection.close()
 
     def stop(self) -> None:
         self._stop.set()

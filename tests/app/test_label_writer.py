@@ -136,3 +136,37 @@ def test_the_write_ahead_log_is_checkpointed_while_serving(tmp_path, media_root,
     finally:
         application.state.engine.dispose()
     assert not checkpointer._thread.is_alive()  # stopped with the engine
+
+
+def test_the_checkpointer_outlives_a_locked_database_at_start_up(tmp_path):
+    """Seen under load: the checkpointer's first connection found the file locked (a
+    migration holding it) and its thread died, so the log was never checkpointed again."""
+    import sqlite3
+    import time
+
+    from app.core.db import WalCheckpointer, make_engine
+
+    db_path = tmp_path / "locked.sqlite"
+    holder = sqlite3.connect(db_path, isolation_level=None)  # rollback journal: WAL needs the file to itself
+    holder.execute("CREATE TABLE t (x BLOB)")
+    holder.execute("BEGIN EXCLUSIVE")
+    engine = make_engine(f"sqlite:///{db_path}")
+    checkpointer = WalCheckpointer(engine, interval_s=0.02)
+    try:
+        time.sleep(0.3)  # several attempts, all on a locked file
+        assert checkpointer._thread.is_alive()
+        holder.execute("ROLLBACK")
+        holder.close()
+        writer = sqlite3.connect(db_path, isolation_level=None)
+        writer.execute("PRAGMA journal_mode=WAL")
+        writer.execute("PRAGMA wal_autocheckpoint=0")
+        size_before = db_path.stat().st_size
+        writer.execute("INSERT INTO t VALUES (zeroblob(200000))")
+        deadline = time.monotonic() + 10
+        while db_path.stat().st_size <= size_before and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert db_path.stat().st_size > size_before  # only a checkpoint moves the row into the file
+        writer.close()
+    finally:
+        engine.dispose()
+    assert not checkpointer._thread.is_alive()

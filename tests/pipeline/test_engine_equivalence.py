@@ -1,4 +1,5 @@
-"""The batched engine and the plain reference give the same learning curves from the same random numbers."""
+"""The batched engine, with either kernel, and the plain reference give the same learning curves
+from the same random numbers."""
 
 import itertools
 
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 
 from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
-from pipeline.engine import AgentSpec, run_batch
+from pipeline.engine import KERNELS, AgentSpec, run_batch
 from pipeline.reference import run_reference
 from pipeline.task import ReachTask
 
@@ -18,8 +19,13 @@ AGENTS = [AgentSpec("q"), AgentSpec("ps", C=0.0), AgentSpec("ps", C=0.5), AgentS
           AgentSpec("ps", C=0.25), AgentSpec("ps", C=0.9)] + CLEAR_AGENTS
 
 
-def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8):
-    batch = run_batch(task, agents, runs, episodes, SEED, feedback_rate=feedback_rate)
+@pytest.fixture(params=KERNELS)
+def kernel(request):
+    return request.param
+
+
+def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8, *, kernel):
+    batch = run_batch(task, agents, runs, episodes, SEED, feedback_rate=feedback_rate, kernel=kernel)
     for i, agent in enumerate(agents):
         for run in range(runs):
             reference = run_reference(task, agent, episodes, SEED, run, feedback_rate=feedback_rate)
@@ -36,57 +42,77 @@ def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8):
 
 
 @pytest.mark.parametrize("distractor", [(0, 0), (4, 3), (4, 4)])
-def test_q_policy_shaping_and_clear_match_the_reference(distractor):
+def test_q_policy_shaping_and_clear_match_the_reference(distractor, kernel):
     batch = assert_same(ReachTask(grid=5, distractor=distractor), AGENTS[:6] + [
-        CLEAR_AGENTS[0], AgentSpec("clear", clear=CLEARConfig(features="raw"))])
+        CLEAR_AGENTS[0], AgentSpec("clear", clear=CLEARConfig(features="raw"))], kernel=kernel)
     assert np.all(np.isfinite(batch.returns))
 
 
-def test_every_clear_option_matches_the_reference():
-    assert_same(ReachTask(grid=5, distractor=(0, 4)), CLEAR_AGENTS, runs=2, episodes=25)
+def test_every_clear_option_matches_the_reference(kernel):
+    assert_same(ReachTask(grid=5, distractor=(0, 4)), CLEAR_AGENTS, runs=2, episodes=25, kernel=kernel)
 
 
-def test_curves_differ_between_algorithms():
+def test_curves_differ_between_algorithms(kernel):
     # Guards the test above against comparing something trivially constant.
-    batch = run_batch(ReachTask(grid=5), AGENTS[:2] + CLEAR_AGENTS[:1], RUNS, EPISODES, SEED)
+    batch = run_batch(ReachTask(grid=5), AGENTS[:2] + CLEAR_AGENTS[:1], RUNS, EPISODES, SEED, kernel=kernel)
     assert len({batch.returns[i].tobytes() for i in range(3)}) == 3
 
 
-def test_variants_match_the_reference():
+def test_variants_match_the_reference(kernel):
     agents = [AgentSpec("q"), AgentSpec("ps", C=0.75), CLEAR_AGENTS[0], CLEAR_AGENTS[-1]]
-    assert_same(ReachTask(grid=5, end_at_goal=True, distractor=(0, 4)), agents)
-    assert_same(ReachTask(grid=4, start=(0, 2), goal=(2, 1), distractor=(2, 3), steps=7), agents)
-    assert_same(ReachTask(grid=5, actions=(0, 1, 3, 5, 7)), agents, feedback_rate=0.3)
+    assert_same(ReachTask(grid=5, end_at_goal=True, distractor=(0, 4)), agents, kernel=kernel)
+    assert_same(ReachTask(grid=4, start=(0, 2), goal=(2, 1), distractor=(2, 3), steps=7), agents, kernel=kernel)
+    assert_same(ReachTask(grid=5, actions=(0, 1, 3, 5, 7)), agents, feedback_rate=0.3, kernel=kernel)
 
 
-def test_chunked_runs_equal_one_call():
+def test_chunked_runs_equal_one_call(kernel):
     task, agents = ReachTask(grid=5), [AgentSpec("q"), AgentSpec("ps", C=0.9), CLEAR_AGENTS[0]]
-    whole = run_batch(task, agents, 3, 10, SEED)
-    head = run_batch(task, agents, 2, 10, SEED)
-    tail = run_batch(task, agents, 1, 10, SEED, first_run=2)
+    whole = run_batch(task, agents, 3, 10, SEED, kernel=kernel)
+    head = run_batch(task, agents, 2, 10, SEED, kernel=kernel)
+    tail = run_batch(task, agents, 1, 10, SEED, first_run=2, kernel=kernel)
     np.testing.assert_array_equal(whole.returns, np.concatenate([head.returns, tail.returns], axis=1))
-    alone = run_batch(task, agents[2:], 3, 10, SEED)
+    alone = run_batch(task, agents[2:], 3, 10, SEED, kernel=kernel)
     np.testing.assert_array_equal(alone.returns[0], whole.returns[2])
     np.testing.assert_array_equal(alone.classifiers[0].feature_count_, whole.classifiers[2].feature_count_)
 
 
-def test_seed_determines_the_result():
+def test_seed_determines_the_result(kernel):
     task = ReachTask(grid=5)
-    a, b = (run_batch(task, AGENTS[:3], 2, 10, 1) for _ in range(2))
+    a, b = (run_batch(task, AGENTS[:3], 2, 10, 1, kernel=kernel) for _ in range(2))
     np.testing.assert_array_equal(a.returns, b.returns)
-    assert not np.array_equal(a.returns, run_batch(task, AGENTS[:3], 2, 10, 2).returns)
+    assert not np.array_equal(a.returns, run_batch(task, AGENTS[:3], 2, 10, 2, kernel=kernel).returns)
 
 
-def test_fallback_when_feedback_rules_out_every_action():
+def test_fallback_when_feedback_rules_out_every_action(kernel):
     # With only "stay" and "N", both are optimal in the top row (N bumps the edge), so
     # C = 0 gives Pr_c = 0 to both there and the policy falls back to Boltzmann.
     task = ReachTask(grid=4, actions=(0, 1), distractor=(0, 3))
-    batch = assert_same(task, [AgentSpec("ps", C=0.0), AgentSpec("ps", C=1.0)], runs=2, episodes=20)
+    batch = assert_same(task, [AgentSpec("ps", C=0.0), AgentSpec("ps", C=1.0)], runs=2, episodes=20, kernel=kernel)
     assert np.all(np.isfinite(batch.returns))
 
 
-def test_extreme_trust_tiny_grids_and_constant_feedback():
+def test_extreme_trust_tiny_grids_and_constant_feedback(kernel):
     agents = [AgentSpec("ps", C=1.0), AgentSpec("clear", clear=CLEARConfig(C=1.0)),
               AgentSpec("clear", clear=CLEARConfig(C=0.0, before_training="keep"))]
     for task in (ReachTask(grid=2), ReachTask(grid=3, distractor=(2, 2)), ReachTask(grid=3, start=(2, 2))):
-        assert_same(task, agents, runs=2, episodes=15, feedback_rate=1.0)
+        assert_same(task, agents, runs=2, episodes=15, feedback_rate=1.0, kernel=kernel)
+
+
+def test_the_two_kernels_give_identical_results():
+    # Beyond the curves: the same feedback counts, p* and final classifiers, bit for bit,
+    # on a longer run where CLEAR trains, end-at-goal freezes rows and Δ grows large.
+    agents = [AgentSpec("q"), AgentSpec("ps", C=0.1), AgentSpec("ps", C=1.0)] + CLEAR_AGENTS[::5]
+    for task in (ReachTask(grid=6, distractor=(5, 4)), ReachTask(grid=5, end_at_goal=True)):
+        numba, numpy = (run_batch(task, agents, 4, 120, SEED, kernel=k) for k in ("numba", "numpy"))
+        np.testing.assert_array_equal(numba.returns, numpy.returns)
+        np.testing.assert_array_equal(numba.feedback_given, numpy.feedback_given)
+        np.testing.assert_array_equal(numba.feedback_agreeing, numpy.feedback_agreeing)
+        np.testing.assert_array_equal(numba.p_star, numpy.p_star)
+        for i, model in numpy.classifiers.items():
+            np.testing.assert_array_equal(numba.classifiers[i].feature_count_, model.feature_count_)
+            np.testing.assert_array_equal(numba.classifiers[i].class_count_, model.class_count_)
+
+
+def test_an_unknown_kernel_is_refused():
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        run_batch(ReachTask(grid=3), [AgentSpec("q")], 1, 2, SEED, kernel="cuda")

@@ -19,7 +19,8 @@ def test_smoke_writes_every_output(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["curves.npz", "fig4_0_0.png", "summary.json", "table1.csv", "table1.md"]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["config"]["grid"] == 5 and summary["config"]["runs"] == 2 and summary["config"]["episodes"] == 5
-    assert set(summary["versions"]) == {"python", "numpy", "scipy", "scikit-learn", "matplotlib", "joblib", "clear-study"}
+    assert set(summary["versions"]) == {"python", "numpy", "scipy", "scikit-learn", "numba", "llvmlite", "matplotlib",
+                                       "joblib", "clear-study"}
     assert [r["algorithm"] for r in summary["results"]] == ["q", "clear", "ps-0.9"]
     for r in summary["results"]:
         assert set(r) == {"placement", "algorithm", "C", "runs", "auc_mean", "auc_ci95", "p_star"}
@@ -53,6 +54,18 @@ def test_same_seed_gives_identical_files_and_jobs_do_not_matter(tmp_path):
     assert _files(tmp_path / "d")["curves.npz"] != _files(tmp_path / "a")["curves.npz"]
 
 
+def test_the_numpy_kernel_writes_the_same_results(tmp_path):
+    args = [*TINY[:-4], "--placements", "0,0;4,3", "--algorithms", "q,clear,ps-pstar", "--runs", "3"]
+    assert main([*args, "--out", str(tmp_path / "numba")]) == 0
+    assert main([*args, "--out", str(tmp_path / "numpy"), "--kernel", "numpy"]) == 0
+    numba, numpy = _files(tmp_path / "numba"), _files(tmp_path / "numpy")
+    assert numba.keys() == numpy.keys()
+    assert all(numba[name] == numpy[name] for name in numba if name != "summary.json")
+    summaries = [json.loads((tmp_path / kernel / "summary.json").read_text()) for kernel in ("numba", "numpy")]
+    assert [s["config"].pop("kernel") for s in summaries] == ["numba", "numpy"]
+    assert summaries[0] == summaries[1]
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
@@ -63,6 +76,7 @@ def test_same_seed_gives_identical_files_and_jobs_do_not_matter(tmp_path):
         (["--backend", "ray"], "pip install 'clear-study[ray]'"),
         (["--backend", "spark"], "invalid choice"),
         (["--jobs", "0"], "--jobs must be at least 1"),
+        (["--kernel", "cuda"], "invalid choice"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):

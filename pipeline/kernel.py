@@ -1,0 +1,279 @@
+"""The batched engine's compiled kernel (numba): one episode of every row of a batch.
+
+:func:`pipeline.engine.run_batch` keeps all state in numpy arrays: the Q/V/Δ table, the
+random draws, CLEAR's naive Bayes counts and likelihood tables. Every row of the batch
+runs episode e before any row starts episode e + 1, and CLEAR trains between episodes,
+as in the numpy step. Within an episode the rows are independent, so
+:func:`run_episode` takes them one after the other, each through its T steps; there
+is no per-step interpreter overhead. It computes, in the same order, what the numpy
+step of :func:`pipeline.engine.run_batch` computes (``kernel="numpy"``). Only ``exp``
+and ``log1p`` come from the C library instead of numpy's vector routines, so a weight
+may differ in its last bit.
+
+CLEAR's per-step work is also less here. Its prediction for a state depends only on the
+classifier, which changes between episodes, so it is computed once per visited state and
+episode and kept (:func:`_clear_predict`). ADD's value, which needs the prediction's
+probability, is computed only for actions with Δ = 0 (:func:`_clear_add_log_pc`).
+:func:`clear_train` and :func:`clear_update_best` do CLEAR's end-of-episode labelling,
+counting and traj_m update. The counts are integer sums, so they are exact in any order.
+The log probabilities and the likelihood tables stay in numpy, in the same functions the
+numpy step uses.
+
+Both kernels are tested against the plain reference (:mod:`pipeline.reference`): from
+the same random numbers they give the same learning curves. They are also tested against
+each other: the same curves, feedback counts and classifier counts.
+
+No fast-math. numba keeps IEEE semantics by default: no reassociation, no fused
+multiply-add. This module relies on that.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+FALL, STAGNATE, RISE = 0, 1, 2  # pipeline.nb.CLEAR_CLASSES order
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _log_expit(x: float) -> float:
+    """log(1/(1+e^-x)), as scipy.special.log_expit computes it."""
+    if x < 0:
+        return x - math.log1p(math.exp(x))
+    return -math.log1p(math.exp(-x))
+
+
+@njit(cache=True, nogil=True)
+def run_episode(episode, drawn, draw_offset, starts, feedback_rate,
+                table, delta32, delta_offset, n_states, n_actions, n_told, n_clear,
+                next_state, reward_of_pair, teacher, agrees, goal, end_at_goal,
+                tau, alpha, gamma, log_pc_lookup, lookup_base,
+                by_state, by_action, clear_trained, keep_untrained, add_scale, add_by_division, logit_c,
+                cached_in, cached_sign, cached_log_pc0,
+                traj_states, traj_actions, traj_pairs, traj_valid,
+                returns, given, agreeing):  # pragma: no cover - compiled
+    """Run episode ``episode`` (from 0) of every row; see :func:`pipeline.engine.run_batch`.
+
+    Row i's draws for this episode are ``drawn[i, draw_offset:draw_offset + 1 + 2·T]``:
+    the start cell, then per step the action uniform and the feedback uniform.
+    ``table`` ``(rows·S, width)``: line i·S + s holds Q(s, ·), then V(s) at column A;
+    ``delta32`` is the same memory as int32, Δ(s, a) at column ``delta_offset + a``.
+    Rows ``< n_told`` use Policy Shaping: rows ``< n_clear`` on CLEAR's filtered Δ, the
+    others on the teacher's Δ; log Pr_c of an integer Δ is ``log_pc_lookup[lookup_base[i] + Δ]``.
+    Written: the ``traj_*`` arrays (for CLEAR's training), ``returns[i, episode]``, and
+    ``given``/``agreeing`` are incremented. ``cached_*``: see :func:`_clear_predict`.
+    """
+    n_rows = table.shape[0] // n_states
+    n_steps = traj_actions.shape[0]
+    n_starts = starts.shape[0]
+    log_w = np.empty(n_actions)
+    lpc = np.empty(n_actions)
+    for i in range(n_rows):
+        s = starts[min(int(drawn[i, draw_offset] * n_starts), n_starts - 1)]
+        traj_states[0, i] = s
+        active = True
+        row_tau = tau[i]
+        told = i < n_told
+        base = lookup_base[i] if told else 0
+        ret = 0.0
+        row_given = 0
+        row_agreeing = 0
+        for t in range(n_steps):
+            line = i * n_states + s
+            v = table[line, n_actions]
+            for a in range(n_actions):
+                log_w[a] = (table[line, a] - v) / row_tau
+            if told:
+                # Pr_p ∝ Pr_q·Pr_c in log space, each part shifted to a maximum of 0.
+                if i >= n_clear:
+                    for a in range(n_actions):
+                        lpc[a] = log_pc_lookup[base + delta32[line, delta_offset + a]]
+                elif not clear_trained[i]:
+                    for a in range(n_actions):
+                        d = delta32[line, delta_offset + a] if keep_untrained[i] else 0
+                        lpc[a] = log_pc_lookup[base + d]
+                else:
+                    if cached_in[line] != episode:
+                        _clear_predict(i, s, line, n_states, n_actions, by_state, by_action, cached_sign,
+                                       cached_log_pc0)
+                        cached_in[line] = episode
+                    for a in range(n_actions):
+                        d = delta32[line, delta_offset + a]
+                        slot = line * n_actions + a
+                        if d != 0:  # KEEP, INVERT or DISCARD: sign(pred)·|Δ|, an integer
+                            lpc[a] = log_pc_lookup[base + cached_sign[slot] * abs(d)]
+                        else:  # ADD (or DISCARD if pred is stagnate)
+                            if math.isnan(cached_log_pc0[slot]):
+                                cached_log_pc0[slot] = _clear_add_log_pc(
+                                    i, s, a, n_states, by_state, by_action, cached_sign[slot], add_scale[i],
+                                    add_by_division, logit_c[i])
+                            lpc[a] = cached_log_pc0[slot]
+                lpc_max = lpc[0]
+                for a in range(1, n_actions):
+                    lpc_max = max(lpc_max, lpc[a])
+                if lpc_max == -math.inf:  # Pr_c = 0 everywhere: fall back to Pr_q
+                    for a in range(n_actions):
+                        lpc[a] = 0.0
+                    lpc_max = 0.0
+                told_max = -math.inf
+                for a in range(n_actions):
+                    log_w[a] += lpc[a] - lpc_max
+                    told_max = max(told_max, log_w[a])
+                for a in range(n_actions):
+                    log_w[a] -= told_max
+            # Inverse-CDF sampling (policy.sample_from_log_weights): the number of
+            # cumulative weights, the last excluded, that are <= u·total.
+            total = 0.0
+            for a in range(n_actions):
+                total += math.exp(log_w[a])
+                log_w[a] = total
+            threshold = drawn[i, draw_offset + 1 + 2 * t] * total
+            action = 0
+            for a in range(n_actions - 1):
+                action += log_w[a] <= threshold
+
+            pair = s * n_actions + action
+            s_next = next_state[pair]
+            r = reward_of_pair[pair]
+            traj_actions[t, i] = action
+            traj_pairs[t, i] = pair
+            if active:
+                ret += r
+                if drawn[i, draw_offset + 2 + 2 * t] < feedback_rate:
+                    row_given += 1
+                    row_agreeing += agrees[pair]
+                    if told:
+                        delta32[line, delta_offset + action] += teacher[pair]
+            bootstrap = table[i * n_states + s_next, n_actions]  # V(s') before V(s) changes
+            terminal = end_at_goal and s_next == goal
+            if terminal:
+                target = r
+            else:
+                target = r + gamma[i] * bootstrap
+            q_sa = table[line, action]
+            if active:
+                table[line, action] = q_sa + (target - q_sa) * alpha[i]
+                v = table[line, 0]
+                for a in range(1, n_actions):
+                    v = max(v, table[line, a])
+                table[line, n_actions] = v
+            if end_at_goal:
+                traj_valid[t, i] = active
+                if not active:
+                    s_next = s
+                if terminal:
+                    active = False
+            traj_states[t + 1, i] = s_next
+            s = s_next
+        returns[i, episode] = ret
+        given[i] += row_given
+        agreeing[i] += row_agreeing
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _clear_jll(state_line, i, a, by_state, by_action, k) -> float:  # pragma: no cover - compiled
+    """Row i's joint log likelihood of class k for its pair (s, a), line i·S + s of ``by_state``
+    (pipeline.engine._ClearRows)."""
+    return by_state[k, state_line] + by_action[k, a, i]
+
+
+@njit(cache=True, nogil=True)
+def _clear_predict(i, s, line, n_states, n_actions, by_state, by_action, cached_sign,
+                   cached_log_pc0):  # pragma: no cover - compiled
+    """pred_s of trained row i for every action in state s, stored for this episode.
+
+    ``cached_sign[line·A + a]``: -1, 0 or 1 for pred_s fall, stagnate or rise (ties go to
+    the lowest class), so that a non-zero Δ is filtered to sign·|Δ| (KEEP, INVERT or
+    DISCARD). ``cached_log_pc0`` is reset to NaN: log Pr_c of ADD for Δ = 0, computed when
+    first needed (:func:`_clear_add_log_pc`). The classifier changes only between
+    episodes, so one computation per visited state and episode serves every step in it.
+    """
+    n_classes = by_state.shape[0]
+    state_line = i * n_states + s
+    for a in range(n_actions):
+        fall = _clear_jll(state_line, i, a, by_state, by_action, FALL)
+        stagnate = _clear_jll(state_line, i, a, by_state, by_action, STAGNATE)
+        top = max(fall, stagnate)
+        for k in range(STAGNATE + 1, n_classes):
+            top = max(top, _clear_jll(state_line, i, a, by_state, by_action, k))
+        if fall == top:
+            sign = -1
+        elif stagnate == top:
+            sign = 0
+        else:
+            sign = 1
+        cached_sign[line * n_actions + a] = sign
+        cached_log_pc0[line * n_actions + a] = math.nan
+
+
+@njit(cache=True, nogil=True)
+def _clear_add_log_pc(i, s, a, n_states, by_state, by_action, sign, add_scale, add_by_division,
+                      logit_c) -> float:  # pragma: no cover - compiled
+    """log Pr_c of CLEAR's value for Δ = 0: ±add_scale·probs[pred] (ADD), or 0 for stagnate."""
+    if sign == 0:
+        return _log_expit(0.0)
+    n_classes = by_state.shape[0]
+    state_line = i * n_states + s
+    top = _clear_jll(state_line, i, a, by_state, by_action, 0)
+    for k in range(1, n_classes):
+        top = max(top, _clear_jll(state_line, i, a, by_state, by_action, k))
+    evidence = 0.0  # Σ_k exp(jll_k - top); 1/evidence = predict_proba of pred_s
+    for k in range(n_classes):
+        jll = _clear_jll(state_line, i, a, by_state, by_action, k)
+        evidence += 1.0 if jll == top else math.exp(jll - top)  # exp(0) = 1 exactly
+    if add_by_division:
+        added = add_scale / evidence
+    else:
+        added = add_scale * (1.0 / evidence)
+    value = added if sign > 0 else -added
+    return _log_expit(value * logit_c) if value != 0 else _log_expit(0.0)
+
+
+@njit(cache=True, nogil=True)
+def clear_train(episode, episodes, first_row, returns, r_max, r_min, best_pairs, skip_first, pairs, valid,
+                sample_feature, sample_value, feature_count, class_count):  # pragma: no cover - compiled
+    """Label episode ``episode`` (from 1) of CLEAR rows ``first_row`` ... and add its samples.
+
+    What pipeline.engine._ClearRows.end_episode does in numpy for one group of rows
+    sharing a model: the label by pipeline.clear.episode_label; every step taken, except
+    pairs of traj_m in a stagnate episode (and all of episode 1 with
+    first_episode_label "skip"), adds weight e² to its label's class count and e² times
+    each of its three feature values (``sample_feature``/``sample_value`` by pair) to
+    the feature counts. All are integers, so the sums are exact in any order.
+    """
+    n_steps = pairs.shape[1]
+    weight = float(episode * episode)
+    share = episode / episodes
+    for g in range(feature_count.shape[0]):
+        i = first_row + g
+        episode_return = returns[i]
+        if episode_return > r_max[i]:
+            label = RISE
+        elif episode_return <= r_max[i] - share * (r_max[i] - r_min[i]):
+            label = FALL
+        else:
+            label = STAGNATE
+        if episode == 1 and skip_first[i]:
+            continue
+        for t in range(n_steps):
+            pair = pairs[i, t]
+            if not valid[i, t] or (label == STAGNATE and best_pairs[i, pair]):
+                continue
+            class_count[g, label] += weight
+            for p in range(sample_feature.shape[1]):
+                feature_count[g, label, sample_feature[pair, p]] += weight * sample_value[pair, p]
+
+
+@njit(cache=True, nogil=True)
+def clear_update_best(returns, r_max, r_min, best_pairs, pairs, valid):  # pragma: no cover - compiled
+    """After training: a new best return replaces R_max and traj_m; R_min follows the minimum."""
+    for i in range(best_pairs.shape[0]):
+        if returns[i] > r_max[i]:
+            best_pairs[i, :] = False
+            for t in range(pairs.shape[1]):
+                if valid[i, t]:
+                    best_pairs[i, pairs[i, t]] = True
+            r_max[i] = returns[i]
+        r_min[i] = min(r_min[i], returns[i])
