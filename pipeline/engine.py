@@ -254,18 +254,22 @@ class _ClearRows:
 
     def _end_episode_compiled(self, task: ReachTask, episode: int, episodes: int, returns: np.ndarray,
                               pairs: np.ndarray, valid: np.ndarray) -> None:
-        """:meth:`end_episode` with the labelling, counting and traj_m update compiled
-        (pipeline.kernel); the counts are integer sums, so they are the same whatever the order."""
-        from pipeline.kernel import clear_train, clear_update_best
+        """:meth:`end_episode` with the labelling, counting, traj_m update and tables compiled
+        (pipeline.kernel); the counts are integer sums, so they are the same whatever the order,
+        and the tables are the same sums as :meth:`_refresh`'s."""
+        from pipeline.kernel import clear_tables, clear_train, clear_update_best
 
+        # (any_trained and all_trained are the numpy kernel's; they are not kept up here)
         for (rows, _, model), (sample_feature, sample_value) in zip(self.groups, self.samples):
             clear_train(episode, episodes, rows.start, returns, self.r_max, self.r_min, self.best_pairs,
                         self.skip_first, pairs, valid, sample_feature,
                         self._ones if sample_value is None else sample_value, model.feature_count_,
                         model.class_count_)
-            model.update_log_probs()
         clear_update_best(returns, self.r_max, self.r_min, self.best_pairs, pairs, valid)
-        self._refresh(task)
+        for (rows, features, model) in self.groups:
+            model.update_log_probs()
+            clear_tables(rows.start, features == "onehot", model.feature_log_prob_, model.class_log_prior_,
+                         model.class_count_, task.grid, task.n_actions, self.by_state, self.by_action, self.trained)
 
 
 def _line_width(n_actions: int) -> int:
@@ -283,6 +287,32 @@ def _aligned_zeros(shape: tuple[int, int]) -> np.ndarray:
     return buffer[skip:skip + size].reshape(shape)
 
 
+#: Bytes of Q/V/Δ table per pass of the compiled kernel (run_batch splits larger batches):
+#: about the 2 MB of one core's L2 cache here. 15×15 with the paper's 7 learners gives
+#: passes of 10 runs, 22 % faster per run than one pass of 100 (bench/simulate.py notes).
+PASS_TABLE_BYTES = 2 << 20
+
+
+def _runs_per_pass(task: ReachTask, n_agents: int) -> int:
+    row_bytes = task.n_states * _line_width(task.n_actions) * 8
+    return max(1, PASS_TABLE_BYTES // (n_agents * row_bytes))
+
+
+def _concatenate(parts: list[BatchResult], agents: Sequence[AgentSpec]) -> BatchResult:
+    """One result from results of consecutive runs of the same agents."""
+    given = np.concatenate([part.feedback_given for part in parts], axis=1)
+    agreeing = np.concatenate([part.feedback_agreeing for part in parts], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p_star = agreeing.sum(axis=1) / given.sum(axis=1)
+    classifiers = {
+        i: BatchedMultinomialNB.from_counts(
+            np.concatenate([part.classifiers[i].class_count_ for part in parts]),
+            np.concatenate([part.classifiers[i].feature_count_ for part in parts]), agents[i].clear.alpha)
+        for i in parts[0].classifiers}
+    return BatchResult(np.concatenate([part.returns for part in parts], axis=1), p_star, given, agreeing,
+                       classifiers)
+
+
 def _stream(seed: int, run: int, stream_key: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(
         np.random.SeedSequence(int(seed), spawn_key=(int(run), stream_key))))
@@ -298,7 +328,8 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
               progress: Callable[[int], None] | None = None, kernel: str = "numba") -> BatchResult:
     """Run ``runs`` runs (numbered ``first_run`` ...) of every agent on ``task``, in lockstep.
 
-    ``progress``, if given, is called with 1 after every episode. Deterministic given the
+    ``progress``, if given, is called after every episode with the number of agent-episodes
+    just run (they add up to ``len(agents)·runs·episodes``). Deterministic given the
     arguments; no global random state is used. ``kernel`` (:data:`KERNELS`) chooses how
     an episode is advanced. The two kernels give the same results; this is tested on
     small tasks and was checked on the paper's full sweep, where the files were
@@ -326,6 +357,13 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
         raise ValueError(f"feedback_rate must be in [0, 1], got {feedback_rate}")
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    pass_runs = _runs_per_pass(task, len(agents)) if kernel == "numba" else runs
+    if runs > pass_runs:
+        # The compiled kernel is fastest when a pass's tables fit the CPU cache; rows never
+        # interact, so passes over consecutive runs give the same results as one call.
+        return _concatenate([run_batch(task, agents, min(pass_runs, runs - first), episodes, seed, feedback_rate,
+                                       first_run + first, progress, kernel)
+                             for first in range(0, runs, pass_runs)], agents)
 
     # Rows are grouped by agent: CLEAR agents first (grouped by feature encoding), then
     # Policy Shaping, then Q-learning. The first two ("told" rows) use Δ; Q-learning
@@ -372,7 +410,7 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     row_lines = np.arange(n_rows) * S
     column_of = np.arange(n_rows)  # row i's entry of action a in an (A, rows) block: a·rows + i
     can_rule_out = bool(np.isinf(logit_c[:n_told]).any())  # only C = 0 or 1 gives Pr_c = 0
-    if n_ps:
+    if n_ps and kernel == "numpy":
         # log Pr_c(Δ) for every integer Δ a run can reach, per distinct C of the Policy
         # Shaping rows: a lookup gives the same bits as evaluating log_expit(Δ·logit C).
         trusts, trust_index = np.unique(logit_c[n_clear:n_told], return_inverse=True)
@@ -571,7 +609,7 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
             clear.end_episode(task, episode + 1, episodes, returns[:n_clear, episode],
                               traj_pairs[:, :n_clear].T, traj_valid[:, :n_clear].T)
         if progress is not None:
-            progress(1)
+            progress(n_rows)
 
     n_agents = len(agents)
     position = {agent: pos for pos, agent in enumerate(order)}  # agent -> its block of rows

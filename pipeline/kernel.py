@@ -16,8 +16,8 @@ episode and kept (:func:`_clear_predict`). ADD's value, which needs the predicti
 probability, is computed only for actions with Δ = 0 (:func:`_clear_add_log_pc`).
 :func:`clear_train` and :func:`clear_update_best` do CLEAR's end-of-episode labelling,
 counting and traj_m update. The counts are integer sums, so they are exact in any order.
-The log probabilities and the likelihood tables stay in numpy, in the same functions the
-numpy step uses.
+:func:`clear_tables` rebuilds the likelihood tables by the same sums as the numpy step. The
+log probabilities themselves stay in numpy, in the function the numpy step uses.
 
 Both kernels are tested against the plain reference (:mod:`pipeline.reference`): from
 the same random numbers they give the same learning curves. They are also tested against
@@ -277,3 +277,40 @@ def clear_update_best(returns, r_max, r_min, best_pairs, pairs, valid):  # pragm
                     best_pairs[i, pairs[i, t]] = True
             r_max[i] = returns[i]
         r_min[i] = min(r_min[i], returns[i])
+
+
+@njit(cache=True, nogil=True)
+def clear_tables(first_row, one_hot, feature_log_prob, class_log_prior, class_count, grid, n_actions,
+                 by_state, by_action, trained):  # pragma: no cover - compiled
+    """Rebuild CLEAR rows ``first_row`` ...'s likelihood tables from one group's model.
+
+    The same sums, in the same order, as pipeline.clear.log_likelihood_tables followed by
+    pipeline.engine._ClearRows._refresh: ``by_state[k, i·S + x·N + y] = (by_x[x] + prior)
+    + by_y[y]`` and ``by_action[k, a, i]``, where a prior of NaN (untrained) is 0 and
+    -inf (a class never seen) is the most negative float, as np.nan_to_num maps them.
+    """
+    n_states = grid * grid
+    lowest = -np.finfo(np.float64).max
+    for g in range(feature_log_prob.shape[0]):
+        i = first_row + g
+        total = 0.0
+        for k in range(class_count.shape[1]):
+            total += class_count[g, k]
+        trained[i] = total > 0
+        for k in range(feature_log_prob.shape[1]):
+            prior = class_log_prior[g, k]
+            prior = 0.0 if math.isnan(prior) else max(prior, lowest)
+            for x in range(grid):
+                if one_hot:
+                    by_x = feature_log_prob[g, k, x] + prior
+                else:
+                    by_x = x * feature_log_prob[g, k, 0] + prior
+                for y in range(grid):
+                    by_y = feature_log_prob[g, k, grid + y] if one_hot else y * feature_log_prob[g, k, 1]
+                    by_state[k, i * n_states + x * grid + y] = by_x + by_y
+            for a in range(n_actions):
+                if one_hot:
+                    by_action[k, a, i] = feature_log_prob[g, k, 2 * grid + a]
+                else:
+                    by_action[k, a, i] = a * feature_log_prob[g, k, 2]
+

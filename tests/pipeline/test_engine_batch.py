@@ -14,7 +14,7 @@ def test_result_shapes_and_progress():
     assert result.returns.shape == (3, 2, 5) and result.returns.dtype == np.float64
     assert result.feedback_given.shape == (3, 2) and result.p_star.shape == (3,)
     assert list(result.classifiers) == [1] and result.classifiers[1].n_models == 2
-    assert sum(calls) == 5
+    assert sum(calls) == 3 * 2 * 5  # agent-episodes
 
 
 def test_returns_are_sums_of_rewards():

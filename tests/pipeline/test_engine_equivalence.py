@@ -116,3 +116,48 @@ def test_the_two_kernels_give_identical_results():
 def test_an_unknown_kernel_is_refused():
     with pytest.raises(ValueError, match="kernel must be one of"):
         run_batch(ReachTask(grid=3), [AgentSpec("q")], 1, 2, SEED, kernel="cuda")
+
+
+def test_passes_over_consecutive_runs_give_the_same_results(monkeypatch):
+    # The compiled kernel splits a batch into cache-sized passes; force one run per pass.
+    import pipeline.engine
+
+    monkeypatch.setattr(pipeline.engine, "PASS_TABLE_BYTES", 1)
+    task, agents = ReachTask(grid=5, distractor=(0, 4)), [AgentSpec("q"), AgentSpec("ps", C=0.9)] + CLEAR_AGENTS[:2]
+    calls = []
+    passes = run_batch(task, agents, 4, 25, SEED, kernel="numba", progress=calls.append)
+    whole = run_batch(task, agents, 4, 25, SEED, kernel="numpy")
+    assert len(calls) == 4 * 25 and sum(calls) == len(agents) * 4 * 25  # one pass per run
+    np.testing.assert_array_equal(passes.returns, whole.returns)
+    np.testing.assert_array_equal(passes.feedback_given, whole.feedback_given)
+    np.testing.assert_array_equal(passes.feedback_agreeing, whole.feedback_agreeing)
+    np.testing.assert_array_equal(passes.p_star, whole.p_star)
+    assert passes.classifiers.keys() == whole.classifiers.keys() == {2, 3}
+    for i, model in whole.classifiers.items():
+        np.testing.assert_array_equal(passes.classifiers[i].feature_count_, model.feature_count_)
+        np.testing.assert_array_equal(passes.classifiers[i].feature_log_prob_, model.feature_log_prob_)
+
+
+def test_compiled_likelihood_tables_equal_the_numpy_ones_bit_for_bit():
+    from pipeline.engine import _ClearRows
+    from pipeline.kernel import clear_tables
+
+    task = ReachTask(grid=6)
+    configs = [CLEARConfig()] * 3 + [CLEARConfig(features="raw")] * 2
+    rows = _ClearRows(configs, task, np.full(len(configs), 1.386))
+    rng = np.random.default_rng(3)
+    for _, _, model in rows.groups:
+        model.class_count_[:] = rng.integers(0, 4, model.class_count_.shape) * 100.0
+        model.class_count_[0] = 0.0  # one untrained model (NaN prior), the others with unseen classes (-inf)
+        model.feature_count_[:] = rng.integers(0, 50, model.feature_count_.shape) * 9.0
+        model.update_log_probs()
+    rows._refresh(task)
+    by_state, by_action = np.full_like(rows.by_state, np.nan), np.full_like(rows.by_action, np.nan)
+    trained = np.zeros_like(rows.trained)
+    for group, features, model in rows.groups:
+        clear_tables(group.start, features == "onehot", model.feature_log_prob_, model.class_log_prior_,
+                     model.class_count_, task.grid, task.n_actions, by_state, by_action, trained)
+    np.testing.assert_array_equal(by_state, rows.by_state)
+    np.testing.assert_array_equal(by_action, rows.by_action)
+    np.testing.assert_array_equal(trained, rows.trained)
+    assert not trained.all() and trained.any()
