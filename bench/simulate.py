@@ -4,6 +4,7 @@
     .venv/bin/python bench/simulate.py --part sweep --jobs 2
     .venv/bin/python bench/simulate.py --part ratio
     .venv/bin/python bench/simulate.py --part big
+    .venv/bin/python bench/simulate.py --part passes
 
 - sweep: the full default sweep (6 placements × 7 algorithms × 100 runs × 750
   episodes, 15×15) through pipeline.experiment.run_sweep: wall time,
@@ -16,6 +17,9 @@
   --repeats, taken in turn so that all three see the same machine. The
   kernel's compile or cache load happens before the timing and is printed on
   its own line.
+- passes: the compiled kernel's time per agent-step for 100 runs of the same
+  configuration (300 episodes) with passes of 5, 10, 20, 50 and 100 runs
+  (pipeline.engine.PASS_TABLE_BYTES set to match), best of --repeats.
 - big: peak RSS of a 50×50 sweep of 100 runs (all six placements × seven
   learners, few episodes: memory is set by the state tables, not the length).
 """
@@ -92,9 +96,37 @@ def _ratio(reference_episodes: int, batched_runs: int, repeats: int) -> None:
               f"speed-up {best['reference'] / best[kernel]:,.0f}x per run")
 
 
+def _passes(repeats: int, episodes: int = 300) -> None:
+    import pipeline.engine as engine
+    from pipeline.engine import AgentSpec, run_batch
+    from pipeline.task import ReachTask
+    from pipeline.teacher import static_p_star
+
+    task = ReachTask(grid=15, distractor=(0, 0))
+    agents = [AgentSpec("q"), AgentSpec("clear")] + [AgentSpec("ps", C=c) for c in (0.1, 0.25, 0.75, 0.9, static_p_star(task))]
+    run_batch(task, agents, runs=1, episodes=1, seed=0)  # compile or load the kernel first
+    row_bytes = task.n_states * engine._line_width(task.n_actions) * 8
+    sizes = (5, 10, 20, 50, 100)
+    best = {size: float("inf") for size in sizes}
+    default = engine.PASS_TABLE_BYTES
+    try:
+        for _ in range(repeats):  # sizes in turn, so that each sees the same machine
+            for size in sizes:
+                engine.PASS_TABLE_BYTES = size * len(agents) * row_bytes
+                start = time.perf_counter()
+                run_batch(task, agents, runs=100, episodes=episodes, seed=0)
+                best[size] = min(best[size], (time.perf_counter() - start) / (len(agents) * 100 * episodes * 2 * task.grid))
+    finally:
+        engine.PASS_TABLE_BYTES = default
+    print(f"passes: the paper's 7 learners, 15x15, 100 runs x {episodes} episodes in one call, best of {repeats}; "
+          f"the default PASS_TABLE_BYTES gives {engine._runs_per_pass(task, len(agents))} runs a pass")
+    for size in sizes:
+        print(f"  {size:>3} runs a pass  {best[size] * 1e6:.3f} us per agent-step")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--part", choices=("all", "sweep", "ratio", "big"), default="all")
+    parser.add_argument("--part", choices=("all", "sweep", "ratio", "big", "passes"), default="all")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes for the sweeps (default 2)")
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--episodes", type=int, default=750, help="episodes of the full sweep (default 750)")
@@ -114,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         _sweep(15, args.runs, args.episodes, args.jobs, "full sweep")
     elif args.part == "ratio":
         _ratio(args.ratio_episodes, args.runs, args.repeats)
+    elif args.part == "passes":
+        _passes(args.repeats)
     else:
         _sweep(50, args.runs, args.big_episodes, args.jobs, "50x50 sweep")
     return 0
