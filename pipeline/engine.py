@@ -421,7 +421,10 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     clear = _ClearRows([spec.clear for spec in row_spec[:n_clear]], task, logit_c[:n_clear],
                        kernel) if n_clear else None
     if kernel == "numba":
-        from pipeline.kernel import run_episode
+        try:
+            from pipeline.kernel import run_episode
+        except ImportError as error:  # numba is a dependency, but a platform may lack a build of it
+            raise ValueError(f"kernel 'numba' is not available ({error}); use kernel 'numpy'") from error
 
         # The kernel takes every setting per row and typed arrays even where a group is empty.
         delta32 = table.view(np.int32)  # Δ(s, a) of line l at [l, delta_offset + a]

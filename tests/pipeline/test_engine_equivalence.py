@@ -161,3 +161,13 @@ def test_compiled_likelihood_tables_equal_the_numpy_ones_bit_for_bit():
     np.testing.assert_array_equal(by_action, rows.by_action)
     np.testing.assert_array_equal(trained, rows.trained)
     assert not trained.all() and trained.any()
+
+
+def test_a_missing_numba_is_one_clear_error(monkeypatch):
+    import sys
+
+    monkeypatch.delitem(sys.modules, "pipeline.kernel", raising=False)
+    monkeypatch.setitem(sys.modules, "numba", None)  # import numba now raises ImportError
+    with pytest.raises(ValueError, match="kernel 'numba' is not available .*use kernel 'numpy'"):
+        run_batch(ReachTask(grid=3), [AgentSpec("q")], 1, 2, SEED, kernel="numba")
+    assert run_batch(ReachTask(grid=3), [AgentSpec("q")], 1, 2, SEED, kernel="numpy").returns.shape == (1, 1, 2)
