@@ -3,6 +3,8 @@
 Every (agent, run) pair is one row of a batch of R = n_agents × runs rows. Each row
 owns a Q table, a feedback table Δ and (for CLEAR) a naive Bayes model. Every row runs
 episode e before any row starts e + 1, and CLEAR trains all its rows between episodes.
+The compiled kernel splits a large batch into passes of consecutive runs, each pass
+in lockstep, so that a pass's tables fit the CPU cache (:data:`PASS_TABLE_BYTES`).
 Within an episode, the compiled kernel (:mod:`pipeline.kernel`, the default) advances
 the rows one after another. The numpy kernel instead advances all rows with one numpy
 operation per step. Neither has a Python loop over runs. State is

@@ -1,9 +1,9 @@
 """The batched engine's compiled kernel (numba): one episode of every row of a batch.
 
 :func:`pipeline.engine.run_batch` keeps all state in numpy arrays: the Q/V/Δ table, the
-random draws, CLEAR's naive Bayes counts and likelihood tables. Every row of the batch
-runs episode e before any row starts episode e + 1, and CLEAR trains between episodes,
-as in the numpy step. Within an episode the rows are independent, so
+random draws, CLEAR's naive Bayes counts and likelihood tables. Every row of a pass
+(a batch's consecutive runs whose tables fit the CPU cache) runs episode e before any
+row starts episode e + 1, and CLEAR trains between episodes, as in the numpy step. Within an episode the rows are independent, so
 :func:`run_episode` takes them one after the other, each through its T steps; there
 is no per-step interpreter overhead. It computes, in the same order, what the numpy
 step of :func:`pipeline.engine.run_batch` computes (``kernel="numpy"``). Only ``exp``
