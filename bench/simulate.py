@@ -105,21 +105,20 @@ def _passes(repeats: int, episodes: int = 300) -> None:
     task = ReachTask(grid=15, distractor=(0, 0))
     agents = [AgentSpec("q"), AgentSpec("clear")] + [AgentSpec("ps", C=c) for c in (0.1, 0.25, 0.75, 0.9, static_p_star(task))]
     run_batch(task, agents, runs=1, episodes=1, seed=0)  # compile or load the kernel first
-    row_bytes = task.n_states * engine._line_width(task.n_actions) * 8
     sizes = (5, 10, 20, 50, 100)
     best = {size: float("inf") for size in sizes}
     default = engine.PASS_TABLE_BYTES
     try:
         for _ in range(repeats):  # sizes in turn, so that each sees the same machine
             for size in sizes:
-                engine.PASS_TABLE_BYTES = size * len(agents) * row_bytes
+                engine.PASS_TABLE_BYTES = size * engine.table_bytes_per_run(task, len(agents))
                 start = time.perf_counter()
                 run_batch(task, agents, runs=100, episodes=episodes, seed=0)
                 best[size] = min(best[size], (time.perf_counter() - start) / (len(agents) * 100 * episodes * 2 * task.grid))
     finally:
         engine.PASS_TABLE_BYTES = default
     print(f"passes: the paper's 7 learners, 15x15, 100 runs x {episodes} episodes in one call, best of {repeats}; "
-          f"the default PASS_TABLE_BYTES gives {engine._runs_per_pass(task, len(agents))} runs a pass")
+          f"the default PASS_TABLE_BYTES gives {engine.runs_per_pass(task, len(agents))} runs a pass")
     for size in sizes:
         print(f"  {size:>3} runs a pass  {best[size] * 1e6:.3f} us per agent-step")
 

@@ -295,24 +295,34 @@ def _aligned_zeros(shape: tuple[int, int]) -> np.ndarray:
 PASS_TABLE_BYTES = 2 << 20
 
 
-def _runs_per_pass(task: ReachTask, n_agents: int) -> int:
-    row_bytes = task.n_states * _line_width(task.n_actions) * 8
-    return max(1, PASS_TABLE_BYTES // (n_agents * row_bytes))
+def table_bytes_per_run(task: ReachTask, n_agents: int) -> int:
+    """Bytes of Q/V/Δ table that one run of ``n_agents`` learners on ``task`` takes."""
+    return n_agents * task.n_states * _line_width(task.n_actions) * 8
+
+
+def runs_per_pass(task: ReachTask, n_agents: int) -> int:
+    """Runs in each pass of the compiled kernel: as many as fit :data:`PASS_TABLE_BYTES`, at least 1."""
+    return max(1, PASS_TABLE_BYTES // table_bytes_per_run(task, n_agents))
 
 
 def _concatenate(parts: list[BatchResult], agents: Sequence[AgentSpec]) -> BatchResult:
     """One result from results of consecutive runs of the same agents."""
     given = np.concatenate([part.feedback_given for part in parts], axis=1)
     agreeing = np.concatenate([part.feedback_agreeing for part in parts], axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        p_star = agreeing.sum(axis=1) / given.sum(axis=1)
     classifiers = {
         i: BatchedMultinomialNB.from_counts(
             np.concatenate([part.classifiers[i].class_count_ for part in parts]),
             np.concatenate([part.classifiers[i].feature_count_ for part in parts]), agents[i].clear.alpha)
         for i in parts[0].classifiers}
-    return BatchResult(np.concatenate([part.returns for part in parts], axis=1), p_star, given, agreeing,
-                       classifiers)
+    return BatchResult(np.concatenate([part.returns for part in parts], axis=1), _p_star(given, agreeing),
+                       given, agreeing, classifiers)
+
+
+def _p_star(given: np.ndarray, agreeing: np.ndarray) -> np.ndarray:
+    """Per agent, the share of its feedback (over all runs) that agrees with the true-goal
+    oracle; NaN where it got none. ``given``, ``agreeing``: ``(n_agents, runs)``."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return agreeing.sum(axis=1) / given.sum(axis=1)
 
 
 def _stream(seed: int, run: int, stream_key: int) -> np.random.Generator:
@@ -359,7 +369,7 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
         raise ValueError(f"feedback_rate must be in [0, 1], got {feedback_rate}")
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    pass_runs = _runs_per_pass(task, len(agents)) if kernel == "numba" else runs
+    pass_runs = runs_per_pass(task, len(agents)) if kernel == "numba" else runs
     if runs > pass_runs:
         # The compiled kernel is fastest when a pass's tables fit the CPU cache; rows never
         # interact, so passes over consecutive runs give the same results as one call.
@@ -412,14 +422,15 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     row_lines = np.arange(n_rows) * S
     column_of = np.arange(n_rows)  # row i's entry of action a in an (A, rows) block: a·rows + i
     can_rule_out = bool(np.isinf(logit_c[:n_told]).any())  # only C = 0 or 1 gives Pr_c = 0
-    if n_ps and kernel == "numpy":
-        # log Pr_c(Δ) for every integer Δ a run can reach, per distinct C of the Policy
-        # Shaping rows: a lookup gives the same bits as evaluating log_expit(Δ·logit C).
-        trusts, trust_index = np.unique(logit_c[n_clear:n_told], return_inverse=True)
-        max_delta = episodes * T
-        log_pc_lookup = feedback_log_probs(np.arange(-max_delta, max_delta + 1.0)[None, :],
-                                           trusts[:, None]).ravel()
-        lookup_base = trust_index * (2 * max_delta + 1) + max_delta
+    # log Pr_c(Δ) for every integer Δ a run can reach, per distinct C of the told rows: a
+    # lookup gives the same bits as evaluating log_expit(Δ·logit C). Told row i's Δ = 0 is
+    # at told_base[i]; the numpy kernel looks up its Policy Shaping rows, the compiled
+    # kernel CLEAR's integer filtered Δ as well.
+    told_trusts, told_index = np.unique(logit_c[:n_told], return_inverse=True)
+    max_delta = episodes * T
+    told_lookup = feedback_log_probs(np.arange(-max_delta, max_delta + 1.0)[None, :],
+                                     told_trusts[:, None]).ravel() if n_told else np.zeros(1)
+    told_base = (told_index * (2 * max_delta + 1) + max_delta).astype(np.intp)
     clear = _ClearRows([spec.clear for spec in row_spec[:n_clear]], task, logit_c[:n_clear],
                        kernel) if n_clear else None
     if kernel == "numba":
@@ -433,13 +444,6 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
         row_tau = np.broadcast_to(tau, n_rows).astype(np.float64)
         row_alpha = np.broadcast_to(alpha, n_rows).astype(np.float64)
         row_gamma = np.broadcast_to(gamma, n_rows).astype(np.float64)
-        # log Pr_c(Δ) of every reachable integer Δ, per distinct C of the told rows (Policy
-        # Shaping and CLEAR), as for the numpy step; told row i's Δ = 0 is at told_base[i].
-        told_trusts, told_index = np.unique(logit_c[:n_told], return_inverse=True)
-        told_max_delta = episodes * T
-        told_lookup = feedback_log_probs(np.arange(-told_max_delta, told_max_delta + 1.0)[None, :],
-                                         told_trusts[:, None]).ravel() if n_told else np.zeros(1)
-        told_base = (told_index * (2 * told_max_delta + 1) + told_max_delta).astype(np.intp)
         # CLEAR's per-state predictions, valid for the episode they were computed in.
         cached_in = np.full(n_clear * S, -1, dtype=np.int64)
         cached_sign = np.zeros(n_clear * S * A, dtype=np.int64)
@@ -448,7 +452,8 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
         by_state, by_action = np.zeros((n_classes, 0)), np.zeros((n_classes, A, 0))
         clear_trained = keep_untrained = np.zeros(0, dtype=bool)
         add_scale, add_by_division, clear_logit_c = np.zeros(0), False, np.zeros(0)
-        if clear is not None:
+        if clear is not None:  # updated in place between episodes
+            by_state, by_action, clear_trained = clear.by_state, clear.by_action, clear.trained
             keep_untrained = clear.keep_untrained
             add_scale = np.broadcast_to(clear.add_scale, n_clear).astype(np.float64)
             add_by_division = clear.scale_by_division
@@ -498,8 +503,6 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
                 row_tau.fill(tau)
             else:
                 row_tau = tau
-            if clear is not None:
-                by_state, by_action, clear_trained = clear.by_state, clear.by_action, clear.trained
             run_episode(episode, drawn, b * draws_per_episode, starts, feedback_rate,
                         table, delta32, delta_offset, S, A, n_told, n_clear, next_state, reward_of_pair,
                         teacher, agrees, goal, task.end_at_goal, row_tau, row_alpha, row_gamma,
@@ -527,8 +530,8 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
                     # Q-learning rows log Pr_c is the same for every action, so both shifts
                     # leave their log weights unchanged and are skipped.
                     if n_ps:
-                        np.add(gathered_delta[:, n_clear:], lookup_base, out=lookup_index)
-                        np.take(log_pc_lookup, lookup_index, out=lpc_ps, mode="clip")
+                        np.add(gathered_delta[:, n_clear:], told_base[n_clear:], out=lookup_index)
+                        np.take(told_lookup, lookup_index, out=lpc_ps, mode="clip")
                         lpc_s[:, n_clear:] = lpc_ps
                     if clear is not None:
                         clear.log_feedback_weights(lines[:n_clear], gathered_delta[:, :n_clear], lpc_s[:, :n_clear])
@@ -630,7 +633,5 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
                         agents[i].clear.alpha)
     out_given = np.stack([given[rows] for rows in agent_rows])
     out_agreeing = np.stack([agreeing[rows] for rows in agent_rows])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        p_star = out_agreeing.sum(axis=1) / out_given.sum(axis=1)
-    return BatchResult(np.stack([returns[rows] for rows in agent_rows]), p_star,
+    return BatchResult(np.stack([returns[rows] for rows in agent_rows]), _p_star(out_given, out_agreeing),
                        out_given, out_agreeing, classifiers)

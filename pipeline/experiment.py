@@ -196,8 +196,10 @@ class SweepConfig:
             raise ValueError(f"--episodes must be at least 2 (the AUC needs two points), got {self.episodes}")
         if self.chunk_runs < 1:
             raise ValueError(f"chunk_runs must be at least 1, got {self.chunk_runs}")
-        if self.kernel not in ("numba", "numpy"):
-            raise ValueError(f"--kernel must be numba or numpy, got {self.kernel!r}")
+        from pipeline.engine import KERNELS
+
+        if self.kernel not in KERNELS:
+            raise ValueError(f"--kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
         if not 0.0 <= self.feedback_rate <= 1.0:
             raise ValueError(f"feedback rate {self.feedback_rate} is outside [0, 1]")
         if not self.placements:
