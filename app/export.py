@@ -18,11 +18,12 @@ from __future__ import annotations
 import csv
 import io
 import json
+from collections.abc import Mapping, Sequence
 from datetime import datetime, timezone
 
 from sqlalchemy import func, select
 
-from app.models import Label, Participant, StudyMeta
+from app.models import Label, Participant, PlaybackFailure, StudyMeta
 from app.services.participants import as_utc, effective_status, seconds_since
 from app.services.quality import rows_quality
 from pipeline.quality import FLAG_MEANINGS, FLAGS
@@ -43,6 +44,7 @@ PARTICIPANT_FIELDS = (
     "share_below_floor", "catch_failures", "catch_answered", "agreement", "agreement_n",
     *(f"flag_{name}" for name in FLAGS), "flags", "excluded", "exclusion_reasons",
 )
+PLAYBACK_FAILURE_FIELDS = ("participant", "platform", "study_digest", "clip", "path", "step", "reason", "created_at")
 RAW_ID_COLUMNS = {
     "worker_id": "raw_worker_id", "assignment_id": "raw_assignment_id", "hit_id": "raw_hit_id",
     "turk_submit_to": "raw_turk_submit_to", "prolific_pid": "raw_prolific_pid",
@@ -67,7 +69,7 @@ def export_tables(db, *, include_debug: bool = False, raw_ids: bool = False, aba
     from one read of the tables (the dashboard needs both)."""
     now = now or datetime.now(timezone.utc)
     studies = _studies_by_digest(db)
-    actions = {digest: {(a.clip, a.step): a for a in study.shown_actions()} for digest, study in studies.items()}
+    actions = {digest: _actions_of(study) for digest, study in studies.items()}
     participant_list = _participants(db, include_debug, abandon_minutes, now)
     participants = {p["id"]: p for p in participant_list}
     rows = db.execute(select(Label).order_by(Label.participant_id, Label.clip, Label.step)).scalars().all()
@@ -116,10 +118,43 @@ def export_tables(db, *, include_debug: bool = False, raw_ids: bool = False, aba
 
 
 def export_participant_rows(db, *, include_debug: bool = False, raw_ids: bool = False,
-                            abandon_minutes: int = 30, now: datetime | None = None) -> list[dict]:
-    """One dict per participant: PARTICIPANT_FIELDS, plus raw_* platform ID columns when ``raw_ids``."""
-    return export_tables(db, include_debug=include_debug, raw_ids=raw_ids, abandon_minutes=abandon_minutes,
-                         now=now)[0]
+                            abandon_minutes: int = 30, now: datetime | None = None, latest: int | None = None,
+                            ids: Sequence[int] | None = None, quality: Mapping[int, dict] | None = None) -> list[dict]:
+    """One dict per participant: PARTICIPANT_FIELDS, plus raw_* platform ID columns when ``raw_ids``.
+
+    Everyone, in arrival order; or only the ``latest`` newest (newest first), or the participants
+    ``ids`` (in that order), reading only their rows. The quality columns compare each participant
+    with the whole crowd, so with ``latest`` or ``ids`` they come from ``quality`` (participant id ->
+    the columns of pipeline.quality.participant_columns; the dashboard keeps them) and are left
+    out for a participant it lacks.
+    """
+    if latest is None and ids is None:
+        return export_tables(db, include_debug=include_debug, raw_ids=raw_ids, abandon_minutes=abandon_minutes,
+                             now=now)[0]
+    now = now or datetime.now(timezone.utc)
+    participants = _participants(db, include_debug, abandon_minutes, now, latest=latest, ids=ids)
+    if ids is not None:
+        position = {i: k for k, i in enumerate(ids)}
+        participants.sort(key=lambda p: position[p["id"]])
+    sizes = {digest: len(actions) for digest, actions in _shown_actions(db).items()}
+    quality = quality or {}
+    return [_participant_row(p, raw_ids, sizes[p["study_digest"]], quality.get(p["id"], {})) for p in participants]
+
+
+def export_playback_failures(db, *, include_debug: bool = False, raw_ids: bool = False) -> list[dict]:
+    """One dict per playback failure (PLAYBACK_FAILURE_FIELDS), in the order they were recorded: the
+    clips that a participant's browser could not play, where the page stopped their study."""
+    shown = Participant.platform != "debug" if not include_debug else Participant.id.is_not(None)
+    actions = _shown_actions(db)
+    out = []
+    for f, p in db.execute(select(PlaybackFailure, Participant).join(Participant, Participant.id == PlaybackFailure.participant_id)
+                           .where(shown).order_by(PlaybackFailure.id)).all():
+        action = actions[p.study_digest].get((f.clip, f.step))
+        person = {"pseudonym": p.pseudonym, "raw_ids": p.raw_ids or {}}
+        out.append({"participant": _person(person, raw_ids), "platform": p.platform, "study_digest": p.study_digest,
+                    "clip": f.clip, "path": action.path if action else "", "step": f.step, "reason": f.reason,
+                    "created_at": _iso(f.created_at)})
+    return out
 
 
 def _participant_row(p: dict, raw_ids: bool, n_actions: int, quality: dict) -> dict:
@@ -204,10 +239,14 @@ def rows_to_jsonl(rows: list[dict]) -> str:
 
 
 def _participants(db, include_debug: bool, abandon_minutes: int, now: datetime, *,
-                  latest: int | None = None) -> list[dict]:
+                  latest: int | None = None, ids: Sequence[int] | None = None) -> list[dict]:
     shown = Participant.platform != "debug" if not include_debug else Participant.id.is_not(None)
     activity = select(Label.participant_id, func.count().label("n"), func.max(Label.updated_at).label("last"))
     query = select(Participant).where(shown).order_by(Participant.id)
+    if ids is not None:  # these participants' rows and labels only
+        shown = shown & Participant.id.in_(list(ids))
+        activity = activity.where(Label.participant_id.in_(list(ids)))
+        query = select(Participant).where(shown).order_by(Participant.id)
     if latest is not None:  # the newest ``latest`` ids; their labels only (not a GROUP BY over every label)
         newest = select(Participant.id).where(shown).order_by(Participant.id.desc()).limit(latest).subquery()
         first_id = select(func.min(newest.c.id)).scalar_subquery()
@@ -234,6 +273,15 @@ def _participants(db, include_debug: bool, abandon_minutes: int, now: datetime, 
                                if p.completed_at is not None and p.outcome != "screened_out" else None),
         })
     return out
+
+
+def _actions_of(study: StudyDefinition) -> dict[tuple[int, int], LabelledAction]:
+    return {(a.clip, a.step): a for a in study.shown_actions()}
+
+
+def _shown_actions(db) -> dict[str, dict[tuple[int, int], LabelledAction]]:
+    """Study digest -> (clip, step) -> the shown action, of every stored study definition."""
+    return {digest: _actions_of(study) for digest, study in _studies_by_digest(db).items()}
 
 
 def _studies_by_digest(db) -> dict[str, StudyDefinition]:
@@ -309,11 +357,28 @@ DATA_DICTIONARY: dict[str, dict[str, tuple[str, str]]] = {
         "agreement_n": ("int", "analysed answers whose move has a majority among the others"),
         **{f"flag_{name}": ("bool", meaning) for name, meaning in FLAG_MEANINGS.items()},
     },
+    "playback_failures": {
+        "participant": ("string", "the participant's pseudonym, or the platform ID with raw_ids"),
+        "platform": ("string", "as in labels.csv"),
+        "study_digest": ("string", "SHA-256 of the study definition the participant saw"),
+        "clip": ("int", "index of the clip that could not play in the study's paths (0-based)"),
+        "path": ("string", "name of that clip's path in the study TOML"),
+        "step": ("int", "the move the page was showing (0-based); the study stopped there"),
+        "reason": ("string", "what the browser reported, e.g. MEDIA_ERR_SRC_NOT_SUPPORTED or no frame within 15 s"),
+        "created_at": ("ISO 8601 UTC", "when the failure was recorded (one record per participant, clip and step)"),
+    },
 }
 
 
+#: (data dictionary section, its heading): the downloads the dictionary describes, in order
+DICTIONARY_FILES = (("labels", "labels.csv and labels.jsonl: one row per label"),
+                    ("participants", "participants.csv: one row per participant"),
+                    ("playback_failures", "playback_failures.csv: one row per clip that could not play"))
+
+
 def data_dictionary() -> dict[str, list[dict]]:
-    """Every column of labels.csv/.jsonl and participants.csv in file order, with type and meaning."""
+    """Every column of labels.csv/.jsonl, participants.csv and playback_failures.csv in file order, with
+    type and meaning."""
     labels = DATA_DICTIONARY["labels"]
     people = {**labels, **DATA_DICTIONARY["participants"]}
     raw = {column: ("string", f"the platform's {key} as given (only with raw_ids)") for key, column in RAW_ID_COLUMNS.items()}
@@ -321,6 +386,8 @@ def data_dictionary() -> dict[str, list[dict]]:
         "labels": [{"column": c, "type": labels[c][0], "meaning": labels[c][1]} for c in LABEL_FIELDS],
         "participants": [{"column": c, "type": {**people, **raw}[c][0], "meaning": {**people, **raw}[c][1]}
                          for c in participant_fields(raw_ids=True)],
+        "playback_failures": [{"column": c, "type": t, "meaning": m}
+                              for c, (t, m) in DATA_DICTIONARY["playback_failures"].items()],
     }
 
 
@@ -331,8 +398,7 @@ def data_dictionary_markdown() -> str:
              "(`DATA_DICTIONARY`); the server serves the same table at `/admin/export/data-dictionary`. "
              "CSV files write booleans as `true`/`false` and missing values as empty cells; "
              "JSON Lines use JSON types and `null`.", ""]
-    for name, title in (("labels", "labels.csv and labels.jsonl: one row per label"),
-                        ("participants", "participants.csv: one row per participant")):
+    for name, title in DICTIONARY_FILES:
         lines += [f"## {title}", "", "| column | type | meaning |", "|---|---|---|"]
         lines += [f"| `{c['column']}` | {c['type']} | {c['meaning']} |" for c in data_dictionary()[name]]
         lines.append("")

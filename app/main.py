@@ -84,6 +84,8 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     app.state.running_study = running
     app.state.session_limits = SessionStartLimits.from_settings(settings)
     app.state.dashboard = DashboardFigures(running)
+    with sessionmaker() as db:  # the dashboard's one full read, here rather than in its first request
+        app.state.dashboard.warm_up(db)
     app.state.teach_runtime = None
     if study.mode == "teach":
         atlas = atlas or find_atlas(study, settings.media_dir)

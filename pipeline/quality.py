@@ -108,17 +108,20 @@ def build_table(study: StudyDefinition, checks: Sequence[ParticipantChecks],
     )
 
 
-def participant_columns(report: "QualityReport") -> list[dict]:
-    """Every participant's figures and flags as export columns (see the data dictionary), in order.
+def participant_columns(report: "QualityReport", rows: Sequence[int] | None = None) -> list[dict]:
+    """The figures and flags of every participant (or of the participant indices ``rows``, in that
+    order) as export columns (see the data dictionary).
 
     Columns are converted to Python lists once: indexing numpy arrays per participant and
     column cost seconds at 100,000 participants.
     """
-    median, share = report.median_response_ms.tolist(), report.share_below_floor.tolist()
-    failures, answered = report.catch_failures.tolist(), report.catch_answered.tolist()
-    agreement, agreement_n = report.agreement.tolist(), report.agreement_n.tolist()
-    flags = [report.flags[name].tolist() for name in FLAGS]
-    excluded = report.excluded.tolist()
+    pick = slice(None) if rows is None else np.asarray(rows, dtype=np.int64)
+    median, share = report.median_response_ms[pick].tolist(), report.share_below_floor[pick].tolist()
+    failures, answered = report.catch_failures[pick].tolist(), report.catch_answered[pick].tolist()
+    agreement, agreement_n = report.agreement[pick].tolist(), report.agreement_n[pick].tolist()
+    flags = [report.flags[name][pick].tolist() for name in FLAGS]
+    excluded = report.excluded[pick].tolist()
+    reasons = report.reasons if rows is None else [report.reasons[i] for i in rows]
     out = []
     for i, raised in enumerate(zip(*flags)):
         out.append({
@@ -127,7 +130,7 @@ def participant_columns(report: "QualityReport") -> list[dict]:
             "agreement": _number(agreement[i], 3), "agreement_n": agreement_n[i],
             **{f"flag_{name}": flag for name, flag in zip(FLAGS, raised)},
             "flags": ";".join(name for name, flag in zip(FLAGS, raised) if flag),
-            "excluded": excluded[i], "exclusion_reasons": ";".join(report.reasons[i]),
+            "excluded": excluded[i], "exclusion_reasons": ";".join(reasons[i]),
         })
     return out
 
@@ -209,10 +212,14 @@ def quality_flags(table: QualityTable, rules: QualityRules) -> QualityReport:
     excluded = np.zeros(n, dtype=bool)
     for name in rules.exclude:
         excluded |= flags[name]
+    # each participant's reasons by the bit pattern of its excluding flags: one list per pattern
+    # that occurs, not one per participant and flag (0.3 s at 100,000 participants)
     excluding = [name for name in FLAGS if name in rules.exclude]
-    columns = [flags[name].tolist() for name in excluding]
-    reasons = [[name for name, raised in zip(excluding, row) if raised] for row in zip(*columns)] if columns \
-        else [[] for _ in range(n)]
+    pattern = np.zeros(n, dtype=np.int64)
+    for bit, name in enumerate(excluding):
+        pattern |= flags[name].astype(np.int64) << bit
+    names = {int(m): [name for bit, name in enumerate(excluding) if m >> bit & 1] for m in np.unique(pattern)}
+    reasons = [list(names[m]) for m in pattern.tolist()]
     return QualityReport(median_response_ms=median, share_below_floor=share, catch_failures=catch_failures,
                          catch_answered=catch_answered, agreement=agreement, agreement_n=agreement_n,
                          flags=flags, excluded=excluded, rules=rules, reasons=reasons)
@@ -246,8 +253,13 @@ def _median_by_group(group: np.ndarray, values: np.ndarray, n_groups: int) -> np
     out = np.full(n_groups, np.nan)
     if len(group) == 0:
         return out
-    order = np.lexsort((values, group))
-    v = values[order]
+    if np.all((values >= 0) & (values < 2**31) & (values == np.floor(values))):
+        # whole milliseconds (what the server stores): sort one int64 key, group then value, in
+        # 70 ms instead of np.lexsort's 330 ms at 1.5 M labels; equal keys are equal values
+        key = np.sort((group.astype(np.int64) << 32) | values.astype(np.int64))
+        v = (key & 0xFFFFFFFF).astype(float)
+    else:
+        v = values[np.lexsort((values, group))]
     counts = np.bincount(group, minlength=n_groups)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     some = counts > 0

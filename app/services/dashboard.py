@@ -24,6 +24,7 @@ One ``DashboardFigures`` per app (per worker process); requests share it under a
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from collections import Counter
@@ -36,7 +37,10 @@ from sqlalchemy.orm import aliased
 from app.core.db import write_transaction
 from app.export import export_participant_rows
 from app.models import Label, LabelEvent, Participant
+from app.services.crowd_quality import CrowdQuality, agreement_of
+from app.services.overview import status_lines, study_overview
 from app.services.study import RunningStudy
+from pipeline.quality import Agreement, QualityReport
 
 STATUSES = ("previewed", "started", "completed", "submitted", "abandoned")
 #: seconds a status count may be old
@@ -45,10 +49,15 @@ STATUS_REFRESH_S = 5.0
 FIGURES_MAX_AGE_S = 2.0
 #: newest participants listed on the page
 LATEST_PARTICIPANTS = 100
+#: largest crowd whose agreement bootstrap runs on the request (a few ms); larger ones run in the background
+SYNC_AGREEMENT_RATERS = 2_000
+#: seconds between background recomputations of the agreement while labels keep changing
+AGREEMENT_REFRESH_S = 30.0
 #: seconds an event id that was skipped over may still turn up (a transaction still committing)
 GAP_SECONDS = 60.0
 
 _DEBUG = case((Participant.platform == "debug", 1), else_=0)
+_SCREENED = case((Participant.outcome == "screened_out", 1), else_=0)
 #: migration 0003's tables: the tallies a server last saved, and the last label event they include
 TALLIES = table("dashboard_tallies", column("study_id", String), column("clip", Integer), column("step", Integer),
                 column("label", String), column("debug", Integer), column("n", Integer))
@@ -71,6 +80,13 @@ class DashboardFigures:
         self._page_lock = threading.Lock()
         #: (include_debug, abandon_minutes) -> (when, the rendered page)
         self._pages: dict[tuple[bool, int], tuple[float, bytes]] = {}
+        #: the study definition's participants and labels as arrays (app.services.crowd_quality)
+        self.crowd = CrowdQuality(rs)
+        #: include_debug -> ((crowd version, include_debug), report)
+        self._reports: dict[bool, tuple[tuple, QualityReport]] = {}
+        #: include_debug -> (key, Agreement, epoch s computed)
+        self._agreements: dict[bool, tuple[tuple, Agreement, float]] = {}
+        self._agreement_jobs: dict[bool, threading.Thread] = {}
 
     def page(self, db, render, *, include_debug: bool, abandon_minutes: int) -> bytes:
         """The dashboard page, ``render(figures)``, reused while it is under FIGURES_MAX_AGE_S old.
@@ -87,24 +103,95 @@ class DashboardFigures:
             self._pages[key] = (time.monotonic(), body)
             return body
 
-    def figures(self, db, *, include_debug: bool, abandon_minutes: int, now: datetime | None = None) -> dict:
-        """Status counts, the newest participants' progress and per-action label shares (dashboard.html)."""
+    def warm_up(self, db) -> None:
+        """The one full read (every participant and label of the study definition into the crowd's
+        arrays) and the flags, at start, so that the first dashboard request answers in time."""
+        with self._lock:
+            self._follow(db)
+            self._report(self.crowd.crowd(False), False)
+
+    def _follow(self, db) -> None:
+        """Catch the tallies and the crowd up with what was written since the last look."""
+        if not self.crowd.loaded:
+            self.crowd.load(db)
+        self._catch_up(db)
+        self.crowd.refresh_participants(db)
+
+    def figures(self, db, *, include_debug: bool, abandon_minutes: int, now: datetime | None = None,
+                flag: str | None = None, page: int = 1) -> dict:
+        """Status counts, the newest participants' progress, per-action label shares and the quality
+        overview (app.services.overview.study_overview; ``flag`` and ``page`` pick its table rows)."""
         now = now or datetime.now(timezone.utc)
         with self._lock:
-            self._catch_up(db)
+            self._follow(db)
             by_action = {key: Counter() for key in self._rs.actions}
             for (clip, step, label, debug), n in self._tallies.items():
                 if (clip, step) in by_action and (include_debug or not debug):
                     by_action[(clip, step)][label] += n
             counts = self._status_counts(db, abandon_minutes, now)
-        by_status = {s: sum(n for (status, debug), n in counts.items() if status == s and (include_debug or not debug))
-                     for s in STATUSES}
+            rows = self.crowd.crowd(include_debug)
+            report = self._report(rows, include_debug)
+            agreement = self._agreement(rows, report, include_debug)
+            quality = study_overview(self._rs, self.crowd, rows, report, agreement, flag=flag, page=page)
+        statuses = Counter()
+        for (status, screened, debug), n in counts.items():
+            if include_debug or not debug:
+                statuses[(status, screened)] += n
+        by_status = {s: sum(n for (status, _), n in statuses.items() if status == s) for s in STATUSES}
         by_status["previewed"] = self._rs.preview_views
-        # the newest first (export order is arrival order); merge of main: export_tables reads every row again
+        quality["statuses"], quality["total"], quality["completion_rate"], quality["target_share"] = \
+            status_lines(self._rs, statuses)
+        # only the rows shown are read: the newest participants, and the quality table's page
+        quality["quality_rows"] = export_participant_rows(
+            db, include_debug=include_debug, abandon_minutes=abandon_minutes, now=now,
+            ids=[self.crowd.ids_[r] for r in quality.pop("page_rows")], quality=quality.pop("page_columns"))
         participants = export_participant_rows(db, include_debug=include_debug, abandon_minutes=abandon_minutes,
-                                               now=now)[::-1][:LATEST_PARTICIPANTS]
+                                               now=now, latest=LATEST_PARTICIPANTS)
         return {**action_figures(self._rs, by_action), "by_status": by_status, "participants": participants,
-                "n_participants": sum(by_status[s] for s in STATUSES if s != "previewed")}
+                "n_participants": sum(by_status[s] for s in STATUSES if s != "previewed"), "overview": quality}
+
+    def _report(self, rows, include_debug: bool) -> QualityReport:
+        """The crowd's flags, recomputed only when the crowd changed."""
+        key = (self.crowd.version, include_debug)
+        cached = self._reports.get(include_debug)
+        if cached is None or cached[0] != key:
+            cached = (key, self.crowd.report(rows))
+            self._reports[include_debug] = cached
+        return cached[1]
+
+    def _agreement(self, rows, report: QualityReport, include_debug: bool) -> dict:
+        """{"agreement": Agreement or None, "computed_at": epoch s or None, "current": bool} of the
+        participants no rule excludes (the replay's crowd).
+
+        Recomputed when the crowd changed: here for a crowd of up to SYNC_AGREEMENT_RATERS, else by
+        one background thread at most every AGREEMENT_REFRESH_S (its 1,000 resamples take seconds at
+        100,000 participants), the page showing the last result and its age meanwhile.
+        """
+        key = (self.crowd.version, include_debug)
+        last = self._agreements.get(include_debug)
+        if last is not None and last[0] == key:
+            return {"agreement": last[1], "computed_at": last[2], "current": True}
+        kept = rows[~report.excluded & ~self.crowd.debug_[rows]]
+        if len(kept) <= SYNC_AGREEMENT_RATERS:
+            self._agreements[include_debug] = (key, agreement_of(self.crowd.reliability(kept)), time.time())
+            return self._agreement(rows, report, include_debug)
+        job = self._agreement_jobs.get(include_debug)
+        due = last is None or time.time() - last[2] >= AGREEMENT_REFRESH_S
+        if due and (job is None or not job.is_alive()):
+            matrix = self.crowd.reliability(kept)  # a copy: the thread never sees the arrays change
+
+            def compute() -> None:
+                _lower_this_threads_priority()
+                result = agreement_of(matrix)
+                with self._lock:
+                    self._agreements[include_debug] = (key, result, time.time())
+
+            job = threading.Thread(target=compute, name="dashboard-agreement", daemon=True)
+            self._agreement_jobs[include_debug] = job
+            job.start()
+        if last is None:
+            return {"agreement": None, "computed_at": None, "current": False}
+        return {"agreement": last[1], "computed_at": last[2], "current": False}
 
     def _catch_up(self, db) -> None:
         if self._last_event_id is None and not self._load(db):
@@ -114,7 +201,8 @@ class DashboardFigures:
         e, prev = LabelEvent, aliased(LabelEvent)
         new = e.id > self._last_event_id
         query = (
-            select(e.id, e.clip, e.step, e.label, prev.label, _DEBUG, Participant.study_id)
+            select(e.id, e.clip, e.step, e.label, prev.label, _DEBUG, Participant.study_id, Participant.study_digest,
+                   e.participant_id, e.response_ms, e.revision)
             .join(Participant, Participant.id == e.participant_id)
             .outerjoin(prev, (prev.participant_id == e.participant_id) & (prev.clip == e.clip)
                        & (prev.step == e.step) & (prev.revision == e.revision - 1))
@@ -123,13 +211,15 @@ class DashboardFigures:
         )
         expected = self._last_event_id + 1
         # every study's events are read, so that another study's ids are not taken for gaps
-        for event_id, clip, step, label, previous, debug, study_id in db.execute(query):
+        for event_id, clip, step, label, previous, debug, study_id, digest, participant, ms, revision in db.execute(query):
             if event_id in self._gaps:
                 del self._gaps[event_id]
             elif event_id >= expected:
                 for missing in range(expected, event_id):
                     self._gaps[missing] = time.time()
                 expected = event_id + 1
+            if digest == self._rs.digest:
+                self.crowd.apply_event(participant, clip, step, label, ms, revision)
             if study_id != self._rs.study.id:
                 continue
             if previous is not None:
@@ -193,22 +283,24 @@ class DashboardFigures:
         self._last_event_id = last or 0
 
     def _status_counts(self, db, abandon_minutes: int, now: datetime) -> Counter:
-        """(status, is_debug) -> participants, at most STATUS_REFRESH_S old; "abandoned" split off "started"."""
+        """(status, screened out, is_debug) -> participants, at most STATUS_REFRESH_S old; "abandoned" split
+        off "started"."""
         if self._status is not None:
             when, minutes, counts = self._status
             if minutes == abandon_minutes and time.monotonic() - when < STATUS_REFRESH_S:
                 return counts
         study = Participant.study_id == self._rs.study.id
-        counts = Counter({(status, debug): n for status, debug, n in db.execute(
-            select(Participant.status, _DEBUG, func.count()).where(study).group_by(Participant.status, _DEBUG))})
+        counts = Counter({(status, screened, debug): n for status, screened, debug, n in db.execute(
+            select(Participant.status, _SCREENED, _DEBUG, func.count()).where(study)
+            .group_by(Participant.status, _SCREENED, _DEBUG))})
         cutoff = now - timedelta(minutes=abandon_minutes)
         recent_label = exists().where(Label.participant_id == Participant.id, Label.updated_at >= cutoff)
         for debug, n in db.execute(
                 select(_DEBUG, func.count()).where(study, Participant.status == "started",
                                                    Participant.created_at < cutoff, ~recent_label)
                 .group_by(_DEBUG)):
-            counts[("started", debug)] -= n
-            counts[("abandoned", debug)] += n
+            counts[("started", 0, debug)] -= n
+            counts[("abandoned", 0, debug)] += n
         self._status = (time.monotonic(), abandon_minutes, counts)
         return counts
 
@@ -241,3 +333,11 @@ def action_figures(rs: RunningStudy, by_action: dict[tuple[int, int], Counter]) 
 
 def _share(k: int, n: int) -> float | None:
     return round(100 * k / n, 1) if n else None
+
+
+def _lower_this_threads_priority() -> None:
+    """Run the calling thread at nice 19 (Linux gives each thread its own): participants' requests first."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):  # not Linux, or not permitted: run at the process's priority
+        pass

@@ -1,22 +1,24 @@
 """The dashboard at a glance: recruitment, statuses that cannot be misread, counterbalancing,
-quality flags, agreement and response-time distributions, from the export rows.
+quality flags, agreement and response-time distributions.
 
-Every quality figure comes from the export's own columns (pipeline.quality via
-app.export), so the dashboard, the downloads and ``replay`` cannot disagree.
+Every quality figure is pipeline.quality's, computed over the arrays that
+app.services.crowd_quality.CrowdQuality keeps (the same inputs the exports read from their
+rows), so the dashboard, the downloads and ``replay`` cannot disagree; the status counts come
+from app.services.dashboard's SQL counts. Only one page of the quality table is listed.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from datetime import datetime, timezone
 
 import numpy as np
 
-from app.services.quality import rows_agreement
+from app.services.crowd_quality import CrowdQuality
 from app.services.study import RunningStudy
-from pipeline.quality import FLAG_MEANINGS, FLAGS, Agreement
+from pipeline.quality import FLAG_MEANINGS, FLAGS, QualityReport, participant_columns
 
 #: the dashboard's status lines, in order, each with what it counts; "finished" includes
 #: "handed back", so "completed 0, submitted 2" can no longer read as "no one finished"
@@ -31,37 +33,69 @@ STATUS_MEANINGS: dict[str, str] = {
 }
 #: response-time histogram edges in ms: log-spaced, so 100 ms and 10 s are both readable
 RT_EDGES_MS = (0, 100, 150, 200, 300, 500, 750, 1000, 1500, 2000, 3000, 5000, 10000, math.inf)
-#: the agreement is recomputed only when the labels change (its bootstrap is the costly part)
-_AGREEMENT_CACHE: dict[tuple, Agreement] = {}
+#: participants per page of the quality table (flagged ones first; every count covers everyone)
+QUALITY_PAGE_ROWS = 50
 
 
-def study_overview(rs: RunningStudy, participant_rows: Sequence[Mapping], label_rows: Sequence[Mapping],
-                   *, flag: str | None = None) -> dict:
-    """The dashboard's figures. ``flag``: show only participants with this flag raised
-    (a FLAGS name, "excluded" or "any"); None shows everyone."""
-    statuses = _statuses(rs, participant_rows)
-    target = rs.study.target_participants
-    finished = statuses["finished"]
+def study_overview(rs: RunningStudy, crowd: CrowdQuality, rows: np.ndarray, report: QualityReport,
+                   agreement: dict, *, flag: str | None = None, page: int = 1) -> dict:
+    """The quality half of the dashboard for the crowd ``rows`` (CrowdQuality rows) and its ``report``.
+
+    ``flag``: list only participants with this flag raised (a FLAGS name, "excluded" or "any"; None:
+    everyone), excluded ones first, then flagged ones, newest first within each, QUALITY_PAGE_ROWS
+    to a ``page`` (1-based). ``page_rows`` are the CrowdQuality rows of the page and
+    ``page_columns`` their quality columns by participant id, for export_participant_rows.
+    """
+    rules = rs.study.checks.quality
+    raised = np.zeros(len(rows), dtype=bool)
+    for name in FLAGS:
+        raised |= report.flags[name]
+    match = {None: np.ones(len(rows), dtype=bool), "any": raised, "excluded": report.excluded}.get(flag)
+    if match is None:
+        match = report.flags[flag]
+    ids = np.array(crowd.ids_, dtype=np.int64)[rows]
+    rank = report.excluded.astype(np.int64) + raised  # 2 excluded, 1 flagged, 0 neither
+    candidates = np.flatnonzero(match)
+    ordered = candidates[np.lexsort((-ids[candidates], -rank[candidates]))]
+    pages = max(1, math.ceil(len(ordered) / QUALITY_PAGE_ROWS))
+    page = min(max(1, page), pages)
+    shown = ordered[(page - 1) * QUALITY_PAGE_ROWS: page * QUALITY_PAGE_ROWS]
+    columns = participant_columns(report, shown.tolist())
+    medians = report.median_response_ms[np.isfinite(report.median_response_ms)]
     return {
-        "total": statuses["started"],
-        "target": target,
-        "target_share": _share(finished, target) if target else None,
-        "completion_rate": _share(finished, statuses["started"]),
-        "statuses": [{"key": k, "n": statuses[k], "meaning": STATUS_MEANINGS[k]} for k in STATUS_MEANINGS],
-        "orders": _orders(rs, participant_rows),
-        "flag_counts": {name: sum(bool(p[f"flag_{name}"]) for p in participant_rows) for name in FLAGS},
-        "excluded": sum(bool(p["excluded"]) for p in participant_rows),
+        "target": rs.study.target_participants,
+        "orders": _orders(rs, crowd.order_counts(rows)),
+        "flag_counts": {name: int(report.flags[name].sum()) for name in FLAGS},
+        "excluded": int(report.excluded.sum()),
         "flag_meanings": FLAG_MEANINGS,
-        "exclude_rules": rs.study.checks.quality.exclude,
-        "quality_rows": [p for p in participant_rows if _has_flag(p, flag)],
+        "exclude_rules": rules.exclude,
         "flag_filter": flag,
-        "agreement": _agreement(rs, participant_rows, label_rows),
-        "response_times": _histogram([r["response_ms"] for r in label_rows if r["role"] != "practice"],
-                                     rs.study.checks.quality.speeding_floor_ms),
-        "median_times": _histogram([p["median_response_ms"] for p in participant_rows
-                                    if p["median_response_ms"] is not None],
-                                   rs.study.checks.quality.speeding_median_ms),
+        "n_matching": len(ordered), "page": page, "pages": pages, "page_size": QUALITY_PAGE_ROWS,
+        "page_rows": rows[shown].tolist(),
+        "page_columns": {int(ids[i]): c for i, c in zip(shown.tolist(), columns)},
+        "agreement": agreement["agreement"],
+        "agreement_computed_at": agreement["computed_at"],
+        "agreement_current": agreement["current"],
+        "response_times": _histogram(crowd.answer_times(rows), rules.speeding_floor_ms),
+        "median_times": _histogram(medians, rules.speeding_median_ms),
     }
+
+
+def status_lines(rs: RunningStudy, counts: Counter) -> tuple[list[dict], int, float | None, float | None]:
+    """(STATUS_MEANINGS lines, participants started, completion rate %, share of the target %) from
+    ``counts``: (status, 1 if screened out else 0) -> participants, "abandoned" counted apart."""
+    status = Counter()
+    for (name, _), n in counts.items():
+        status[name] += n
+    screened = sum(n for (_, s), n in counts.items() if s)
+    handed_back = counts[("submitted", 0)]
+    started = sum(status.values())
+    finished = status["completed"] + handed_back
+    lines = {"started": started, "finished": finished, "handed_back": handed_back, "screened_out": screened,
+             "in_progress": status["started"], "abandoned": status["abandoned"], "previewed": rs.preview_views}
+    target = rs.study.target_participants
+    return ([{"key": k, "n": lines[k], "meaning": STATUS_MEANINGS[k]} for k in STATUS_MEANINGS], started,
+            _share(finished, started), _share(finished, target) if target else None)
 
 
 def filter_names() -> tuple[str, ...]:
@@ -101,52 +135,14 @@ def human_time(iso: str | None, now: datetime | None = None) -> str:
     return f"{t.strftime('%d %b %H:%M')} UTC ({when})"
 
 
-def _statuses(rs: RunningStudy, rows: Sequence[Mapping]) -> dict[str, int]:
-    status = Counter(p["status"] for p in rows)
-    screened = sum(p["outcome"] == "screened_out" for p in rows)
-    handed_back = sum(p["status"] == "submitted" and p["outcome"] != "screened_out" for p in rows)
-    return {
-        "started": len(rows),
-        "finished": status["completed"] + handed_back,
-        "handed_back": handed_back,
-        "screened_out": screened,
-        "in_progress": status["started"],
-        "abandoned": status["abandoned"],
-        "previewed": rs.preview_views,
-    }
-
-
-def _orders(rs: RunningStudy, rows: Sequence[Mapping]) -> list[dict]:
+def _orders(rs: RunningStudy, counts: np.ndarray) -> list[dict]:
     """Participants per viewing order of the study (every order listed, even with 0)."""
-    counts = Counter(p["clip_order"] for p in rows)
     names = [path.name for path in rs.study.paths]
-    return [{"order": "-".join(map(str, order)), "clips": [names[c] for c in order],
-             "n": counts.get("-".join(map(str, order)), 0)} for order in rs.clip_orders]
+    return [{"order": "-".join(map(str, order)), "clips": [names[c] for c in order], "n": int(n)}
+            for order, n in zip(rs.clip_orders, counts.tolist())]
 
 
-def _has_flag(p: Mapping, flag: str | None) -> bool:
-    if flag is None:
-        return True
-    if flag == "excluded":
-        return bool(p["excluded"])
-    if flag == "any":
-        return bool(p["flags"])
-    return bool(p[f"flag_{flag}"])
-
-
-def _agreement(rs: RunningStudy, participant_rows: Sequence[Mapping], label_rows: Sequence[Mapping]) -> Agreement:
-    """Krippendorff's alpha of the participants no rule excludes (the replay's crowd)."""
-    kept = [p for p in participant_rows if not p["excluded"] and not p["debug"]]
-    key = (rs.digest, tuple(p["participant"] for p in kept), len(label_rows),
-           max((r["updated_at"] for r in label_rows), default=""))
-    if key not in _AGREEMENT_CACHE:
-        if len(_AGREEMENT_CACHE) > 8:
-            _AGREEMENT_CACHE.clear()
-        _AGREEMENT_CACHE[key] = rows_agreement(rs.study, kept, label_rows)
-    return _AGREEMENT_CACHE[key]
-
-
-def _histogram(values: Sequence[float], threshold: float) -> dict:
+def _histogram(values: Sequence[float] | np.ndarray, threshold: float) -> dict:
     """Bars of ``values`` (ms) over RT_EDGES_MS, heights as shares of the tallest (for an SVG)."""
     counts, _ = np.histogram(np.asarray(values, dtype=float), bins=np.array(RT_EDGES_MS, dtype=float))
     top = max(int(counts.max()) if len(counts) else 0, 1)

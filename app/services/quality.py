@@ -7,18 +7,10 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
-import numpy as np
-
 from app.services.study import RunningStudy
-from pipeline.quality import (
-    LABEL_CODES, Agreement, ParticipantChecks, QualityReport, build_table, krippendorff_alpha, participant_columns,
-    quality_flags, reliability_matrix,
-)
+from pipeline.quality import ParticipantChecks, QualityReport, build_table, participant_columns, quality_flags
 from pipeline.study import StudyDefinition
 
-#: seeded so the dashboard's CI does not move between refreshes of the same data
-ALPHA_SEED = 20260730
-ALPHA_RESAMPLES = 1000
 
 
 def session_outcome(rs: RunningStudy, labels: Sequence[Mapping], comprehension_attempts: int,
@@ -46,20 +38,7 @@ def rows_quality(study: StudyDefinition, participant_rows: Sequence[Mapping],
     return report, columns
 
 
-def rows_agreement(study: StudyDefinition, participant_rows: Sequence[Mapping],
-                   label_rows: Sequence[Mapping]) -> Agreement:
-    """Krippendorff's alpha over the analysed actions of these participants' labels."""
-    analysed = {(a.clip, a.step): j for j, a in enumerate(study.labelled_actions())}
-    position = {row["participant"]: i for i, row in enumerate(participant_rows)}
-    kept = [row for row in label_rows if row["participant"] in position and (row["clip"], row["step"]) in analysed]
-    matrix = reliability_matrix(
-        np.array([position[r["participant"]] for r in kept], dtype=np.int64),
-        np.array([analysed[(r["clip"], r["step"])] for r in kept], dtype=np.int64),
-        np.array([LABEL_CODES[r["label"]] for r in kept], dtype=np.int64),
-        len(participant_rows), len(analysed))
-    return krippendorff_alpha(matrix, seed=ALPHA_SEED, n_resamples=ALPHA_RESAMPLES)
-
-
 def _seconds(value) -> float:
     return math.nan if value in (None, "") else float(value)
+
 

@@ -17,8 +17,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from app.api.deps import ADMIN_COOKIE, RunningStudyDep, SettingsDep, check_same_origin, require_admin, templates
 from app.core.db import SessionDep
 from app.core.security import ADMIN_SESSION_SECONDS, admin_session_cookie, admin_token_matches
-from app.export import export_tables
-from app.services.overview import filter_names, human_duration, human_time, study_overview
+from app.services.overview import filter_names, human_duration, human_time
 
 templates.env.filters["human_time"] = human_time
 templates.env.filters["human_duration"] = human_duration
@@ -63,24 +62,26 @@ def logout(request: Request, rs: RunningStudyDep) -> HTMLResponse:
 @router.get("", response_class=HTMLResponse, dependencies=[Depends(require_admin)], responses={401: {}})
 def dashboard(request: Request, db: SessionDep, rs: RunningStudyDep, settings: SettingsDep,
               include_debug: bool = False, flag: Annotated[Literal[filter_names()] | None, Query()] = None,
+              page: Annotated[int, Query(ge=1, le=1_000_000)] = 1,
               refresh: Annotated[int, Query(ge=0, le=3600)] = REFRESH_SECONDS) -> HTMLResponse:
-    """Recruitment, statuses, counterbalancing, quality flags (``flag`` filters them), agreement,
-    response times, labels per action and each participant's progress; reloads every ``refresh`` s."""
+    """Recruitment, statuses, counterbalancing, quality flags (``flag`` filters them, ``page`` pages
+    them), agreement, response times, labels per action and the newest participants' progress;
+    reloads every ``refresh`` s. Reads only what changed since the last request (app.services.dashboard)."""
     if flag is not None and flag not in filter_names():
         raise HTTPException(status_code=422, detail=f"flag must be one of {', '.join(filter_names())}")
     minutes = settings.ABANDON_MINUTES
 
     def render(figures: dict) -> bytes:
-        participants, labels = export_tables(db, include_debug=include_debug, abandon_minutes=minutes)
-        overview = study_overview(rs, participants, labels, flag=flag)
         # The replay panel (templates/admin/_replay.html) gets its data from the Jinja global
         # replay_panel(request) that app/api/routes/replay.py registers.
-        context = {"study": rs.study, "figures": figures, "overview": overview, "include_debug": include_debug,
-                   "abandon_minutes": minutes, "refresh": refresh, "filters": filter_names(),
+        context = {"study": rs.study, "figures": figures, "overview": figures["overview"],
+                   "include_debug": include_debug, "abandon_minutes": minutes, "refresh": refresh,
+                   "filters": filter_names(), "now": time.time(),
                    "updated": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
         return templates.TemplateResponse(request=request, name="admin/dashboard.html", context=context).body
 
     dashboard_cache = request.app.state.dashboard
-    if flag is None and refresh == REFRESH_SECONDS:  # the same page for every admin, reused for a moment
+    if flag is None and page == 1 and refresh == REFRESH_SECONDS:  # the same page for every admin, reused
         return HTMLResponse(dashboard_cache.page(db, render, include_debug=include_debug, abandon_minutes=minutes))
-    return HTMLResponse(render(dashboard_cache.figures(db, include_debug=include_debug, abandon_minutes=minutes)))
+    return HTMLResponse(render(dashboard_cache.figures(db, include_debug=include_debug, abandon_minutes=minutes,
+                                                       flag=flag, page=page)))

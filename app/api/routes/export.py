@@ -1,5 +1,5 @@
-"""Admin downloads: labels.csv, labels.jsonl (one row per label), participants.csv and the
-data dictionary that describes their columns."""
+"""Admin downloads: labels.csv, labels.jsonl (one row per label), participants.csv,
+playback_failures.csv and the data dictionary that describes their columns."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from fastapi.responses import HTMLResponse, JSONResponse, Response
 from app.api.deps import RunningStudyDep, SettingsDep, require_admin, templates
 from app.core.db import SessionDep
 from app.export import (
-    LABEL_FIELDS, data_dictionary, export_label_rows, export_participant_rows, participant_fields, rows_to_csv,
-    rows_to_jsonl,
+    DICTIONARY_FILES, LABEL_FIELDS, PLAYBACK_FAILURE_FIELDS, data_dictionary, export_label_rows, export_participant_rows,
+    export_playback_failures, participant_fields, rows_to_csv, rows_to_jsonl,
 )
 
 router = APIRouter(prefix="/admin/export", tags=["export"], dependencies=[Depends(require_admin)],
@@ -51,11 +51,18 @@ def participants_csv(db: SessionDep, settings: SettingsDep, include_debug: bool 
     return _download(rows_to_csv(rows, participant_fields(raw_ids)), "participants.csv", CSV)
 
 
+@router.get("/playback_failures.csv", response_class=Response,
+            responses=_documented(CSV, "one row per clip a participant's browser could not play, with a header"))
+def playback_failures_csv(db: SessionDep, include_debug: bool = False, raw_ids: bool = False):
+    rows = export_playback_failures(db, include_debug=include_debug, raw_ids=raw_ids)
+    return _download(rows_to_csv(rows, PLAYBACK_FAILURE_FIELDS), "playback_failures.csv", CSV)
+
+
 @router.get("/data-dictionary", response_class=HTMLResponse)
 def dictionary_page(request: Request, rs: RunningStudyDep):
     """Every export column with its type and meaning."""
     return templates.TemplateResponse(request=request, name="admin/data_dictionary.html",
-                                      context={"study": rs.study, "dictionary": data_dictionary()})
+                                      context={"study": rs.study, "dictionary": data_dictionary(), "files": DICTIONARY_FILES})
 
 
 @router.get("/data-dictionary.json")

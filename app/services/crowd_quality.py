@@ -1,0 +1,221 @@
+"""The dashboard's quality figures at 100,000 participants: the participants of the running study
+definition and their current labels as dense arrays, kept up to date from what changed
+(:class:`CrowdQuality`), so that every flag is one vectorised :func:`pipeline.quality.quality_flags`
+call over them instead of a read of every row. The exports compute the same flags from their
+rows (app.services.quality.rows_quality); tests/app/test_dashboard_quality.py holds the two equal."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from sqlalchemy import func, select
+
+from app.models import Label, Participant
+from app.services.participants import seconds_since
+from app.services.study import RunningStudy
+from pipeline.quality import (
+    LABEL_CODES, ROLE_CODES, Agreement, QualityReport, QualityTable, krippendorff_alpha, quality_flags,
+    reliability_matrix,
+)
+
+#: seeded so the dashboard's CI does not move between refreshes of the same data
+ALPHA_SEED = 20260730
+ALPHA_RESAMPLES = 1000
+
+
+#: label code of a shown action that has no answer yet (LABEL_CODES are -1, 0, +1)
+UNANSWERED = -2
+#: seconds a participant id that was skipped over (PostgreSQL hands out ids before commit) is looked for again
+PARTICIPANT_GAP_SECONDS = 60.0
+_PARTICIPANT_COLUMNS = (Participant.id, Participant.study_digest, Participant.platform, Participant.clip_order,
+                        Participant.status, Participant.comprehension_attempts, Participant.comprehension_passed,
+                        Participant.outcome, Participant.created_at, Participant.completed_at)
+
+
+class CrowdQuality:
+    """The quality inputs of the participants of the running study definition, held as dense arrays
+    and kept up to date from what changed, so that a dashboard refresh at 100,000 participants is one
+    vectorised :func:`pipeline.quality.quality_flags` over them, not a read of every row.
+
+    - ``labels_`` ``(n_rows, n_shown)`` int8: LABEL_CODES of each participant's current answer to each
+      of ``study.shown_actions()``, UNANSWERED where none; ``response_ms_`` and ``revision_`` beside it.
+      Label events are applied with :meth:`apply_event` (app.services.dashboard reads them); an
+      event older than the answer held (a lower revision) is ignored, so applying one twice is harmless.
+    - Per row: the check columns the exports compute (comprehension attempts and pass, time on task),
+      whether the participant is debug, their viewing order, and whether the session is still
+      started. A session's checks change only while it is started (completion and screening set the
+      rest once), so :meth:`refresh_participants` reads the new participants, the started ones and
+      those that just stopped being started, never the finished ones again.
+
+    The crowd (each participant's leave-one-out majority) is this study definition's participants,
+    as in the exports' per-definition crowds. Not thread-safe: the dashboard holds its lock.
+    """
+
+    def __init__(self, rs: RunningStudy) -> None:
+        self._rs = rs
+        shown = rs.study.shown_actions()
+        self._column = {(a.clip, a.step): j for j, a in enumerate(shown)}
+        self._orders = {"-".join(map(str, order)): k for k, order in enumerate(rs.clip_orders)}
+        self.ids_: list[int] = []
+        self._row: dict[int, int] = {}
+        self.labels_ = np.full((0, len(shown)), UNANSWERED, dtype=np.int8)
+        self.response_ms_ = np.zeros((0, len(shown)), dtype=np.int64)
+        self.revision_ = np.zeros((0, len(shown)), dtype=np.int32)
+        self.attempts_ = np.zeros(0, dtype=np.int64)
+        self.passed_ = np.zeros(0, dtype=bool)
+        self.time_on_task_s_ = np.zeros(0)
+        self.debug_ = np.zeros(0, dtype=bool)
+        self.order_ = np.zeros(0, dtype=np.int64)  # index into rs.clip_orders, -1 for another order
+        self.open_ = np.zeros(0, dtype=bool)
+        self._max_id = 0  # highest participant id read, of any study
+        self._gaps: dict[int, float] = {}
+        self._unknown: list[tuple] = []  # events of participants not read yet
+        #: bumped on every change, so that figures computed from an older state are recomputed
+        self.version = 0
+        self.loaded = False
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.ids_)
+
+    def load(self, db) -> None:
+        """Every participant of the study definition and their current labels (once, at start)."""
+        self._read_participants(db, select(*_PARTICIPANT_COLUMNS).order_by(Participant.id))
+        self._max_id = db.execute(select(func.max(Participant.id))).scalar() or 0
+        query = (select(Label.participant_id, Label.clip, Label.step, Label.label, Label.response_ms, Label.revision)
+                 .join(Participant, Participant.id == Label.participant_id)
+                 .where(Participant.study_digest == self._rs.digest))
+        rows = db.execute(query).all()
+        if rows:
+            pid, clip, step, label, ms, revision = (list(c) for c in zip(*rows))
+            r = np.array([self._row[i] for i in pid], dtype=np.int64)
+            j = np.array([self._column[key] for key in zip(clip, step)], dtype=np.int64)
+            self.labels_[r, j] = [LABEL_CODES[x] for x in label]
+            self.response_ms_[r, j], self.revision_[r, j] = ms, revision
+        self.loaded = True
+        self.version += 1
+
+    def apply_event(self, participant_id: int, clip: int, step: int, label: str, response_ms: int,
+                    revision: int) -> None:
+        """One label event of this study definition: the answer, unless a later revision is held."""
+        r = self._row.get(participant_id)
+        if r is None:
+            self._unknown.append((participant_id, clip, step, label, response_ms, revision))
+            return
+        j = self._column[(clip, step)]
+        if revision >= self.revision_[r, j]:
+            self.labels_[r, j], self.response_ms_[r, j], self.revision_[r, j] = LABEL_CODES[label], response_ms, revision
+            self.version += 1
+
+    def refresh_participants(self, db) -> None:
+        """New participants, the started ones and those that stopped being started since the last look;
+        then the events of participants that were not read yet."""
+        was_open = {self.ids_[r] for r in np.flatnonzero(self.open_).tolist()}
+        newest = self._max_id
+        seen = self._read_participants(db, select(*_PARTICIPANT_COLUMNS).where(
+            (Participant.id > newest) | Participant.id.in_(list(self._gaps))
+            | ((Participant.study_id == self._rs.study.id) & (Participant.status == "started"))))
+        ended = sorted(was_open - seen)
+        for first in range(0, len(ended), 500):
+            self._read_participants(db, select(*_PARTICIPANT_COLUMNS).where(Participant.id.in_(ended[first:first + 500])))
+        now = time.time()
+        self._gaps = {i: t for i, t in self._gaps.items() if i not in seen and t > now - PARTICIPANT_GAP_SECONDS}
+        top = max([i for i in seen if i > newest], default=newest)
+        for missing in set(range(newest + 1, top)) - seen:
+            self._gaps[missing] = now
+        self._max_id = top
+        pending, self._unknown = self._unknown, []
+        if pending:
+            self._read_participants(db, select(*_PARTICIPANT_COLUMNS).where(
+                Participant.id.in_(sorted({e[0] for e in pending}))))
+            for event in pending:
+                if event[0] in self._row:
+                    self.apply_event(*event)
+
+    def _read_participants(self, db, query) -> set[int]:
+        """Store the participant rows ``query`` gives; returns every id it gave (of any study)."""
+        seen = set()
+        for p in db.execute(query):
+            seen.add(p.id)
+            if p.study_digest != self._rs.digest:
+                continue
+            r = self._row.get(p.id)
+            if r is None:
+                r = self._add_row(p.id)
+            finished = p.completed_at is not None and p.outcome != "screened_out"
+            values = (p.comprehension_attempts, bool(p.comprehension_passed),
+                      seconds_since(p.created_at, p.completed_at) if finished else math.nan,
+                      p.platform == "debug", self._orders.get(p.clip_order, -1), p.status == "started")
+            before = (self.attempts_[r], self.passed_[r], self.time_on_task_s_[r], self.debug_[r],
+                      self.order_[r], self.open_[r])
+            if values != before:
+                (self.attempts_[r], self.passed_[r], self.time_on_task_s_[r], self.debug_[r], self.order_[r],
+                 self.open_[r]) = values
+                self.version += 1
+        return seen
+
+    def _add_row(self, participant_id: int) -> int:
+        r = len(self.ids_)
+        if r == len(self.attempts_):  # grow every array by half (amortised O(1) per participant)
+            extra = max(64, r // 2)
+            self.labels_ = np.vstack([self.labels_, np.full((extra, self.labels_.shape[1]), UNANSWERED, np.int8)])
+            self.response_ms_ = np.vstack([self.response_ms_, np.zeros((extra, self.labels_.shape[1]), np.int64)])
+            self.revision_ = np.vstack([self.revision_, np.zeros((extra, self.labels_.shape[1]), np.int32)])
+            self.attempts_ = np.concatenate([self.attempts_, np.zeros(extra, np.int64)])
+            self.passed_ = np.concatenate([self.passed_, np.zeros(extra, bool)])
+            self.time_on_task_s_ = np.concatenate([self.time_on_task_s_, np.full(extra, math.nan)])
+            self.debug_ = np.concatenate([self.debug_, np.zeros(extra, bool)])
+            self.order_ = np.concatenate([self.order_, np.full(extra, -1, np.int64)])
+            self.open_ = np.concatenate([self.open_, np.zeros(extra, bool)])
+        self.ids_.append(participant_id)
+        self._row[participant_id] = r
+        return r
+
+    def crowd(self, include_debug: bool) -> np.ndarray:
+        """Row indices of the crowd the exports compare each participant with, ascending."""
+        rows = np.arange(self.n_rows)
+        return rows if include_debug else rows[~self.debug_[: self.n_rows]]
+
+    def table(self, rows: np.ndarray) -> QualityTable:
+        """The QualityTable of the participants ``rows`` (in that order): what build_table gives from
+        their export rows."""
+        labels = self.labels_[rows]
+        participant, action = np.nonzero(labels != UNANSWERED)
+        study = self._rs.study
+        shown = study.shown_actions()
+        return QualityTable(
+            participant=participant, action=action, label=labels[participant, action].astype(np.int64),
+            response_ms=self.response_ms_[rows][participant, action].astype(float),
+            action_role=np.array([ROLE_CODES[a.role] for a in shown], dtype=np.int64),
+            action_expected=np.array([1 if a.told_good else -1 for a in shown], dtype=np.int64),
+            comprehension_attempts=self.attempts_[rows], comprehension_passed=self.passed_[rows],
+            time_on_task_s=self.time_on_task_s_[rows], has_comprehension=study.checks.comprehension is not None)
+
+    def report(self, rows: np.ndarray) -> QualityReport:
+        """Every flag of the participants ``rows``, compared with one another."""
+        return quality_flags(self.table(rows), self._rs.study.checks.quality)
+
+    def reliability(self, rows: np.ndarray) -> np.ndarray:
+        """``(len(rows), n_analysed)``: reliability_matrix of these participants over the analysed actions."""
+        main = [j for j, a in enumerate(self._rs.study.shown_actions()) if a.role == "main"]
+        labels = self.labels_[rows][:, main].astype(np.int64)
+        participant, action = np.nonzero(labels != UNANSWERED)
+        return reliability_matrix(participant, action, labels[participant, action], len(rows), len(main))
+
+    def order_counts(self, rows: np.ndarray) -> np.ndarray:
+        """Participants per viewing order of rs.clip_orders."""
+        order = self.order_[rows]
+        return np.bincount(order[order >= 0], minlength=len(self._rs.clip_orders))
+
+    def answer_times(self, rows: np.ndarray) -> np.ndarray:
+        """Response times (ms) of every answer of these participants except practice ones."""
+        timed = [j for j, a in enumerate(self._rs.study.shown_actions()) if a.role != "practice"]
+        labels, ms = self.labels_[rows][:, timed], self.response_ms_[rows][:, timed]
+        return ms[labels != UNANSWERED].astype(float)
+
+
+def agreement_of(matrix: np.ndarray) -> Agreement:
+    """Krippendorff's alpha of a reliability matrix, with the dashboard's seeded bootstrap."""
+    return krippendorff_alpha(matrix, seed=ALPHA_SEED, n_resamples=ALPHA_RESAMPLES)
