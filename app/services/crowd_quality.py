@@ -150,7 +150,8 @@ class CrowdQuality:
                       p.platform == "debug", self._orders.get(p.clip_order, -1), p.status == "started")
             before = (self.attempts_[r], self.passed_[r], self.time_on_task_s_[r], self.debug_[r],
                       self.order_[r], self.open_[r])
-            if values != before:
+            if values != before and not (math.isnan(values[2]) and math.isnan(before[2])
+                                         and values[:2] + values[3:] == before[:2] + before[3:]):  # NaN != NaN
                 (self.attempts_[r], self.passed_[r], self.time_on_task_s_[r], self.debug_[r], self.order_[r],
                  self.open_[r]) = values
                 self.version += 1
@@ -174,9 +175,10 @@ class CrowdQuality:
         return r
 
     def crowd(self, include_debug: bool) -> np.ndarray:
-        """Row indices of the crowd the exports compare each participant with, ascending."""
-        rows = np.arange(self.n_rows)
-        return rows if include_debug else rows[~self.debug_[: self.n_rows]]
+        """Row indices of the crowd the exports compare each participant with, in participant id order
+        (the exports' order, which the agreement bootstrap's draws depend on)."""
+        rows = np.argsort(np.array(self.ids_, dtype=np.int64), kind="stable")
+        return rows if include_debug else rows[~self.debug_[rows]]
 
     def table(self, rows: np.ndarray) -> QualityTable:
         """The QualityTable of the participants ``rows`` (in that order): what build_table gives from

@@ -61,7 +61,8 @@ def study_overview(rs: RunningStudy, crowd: CrowdQuality, rows: np.ndarray, repo
     page = min(max(1, page), pages)
     shown = ordered[(page - 1) * QUALITY_PAGE_ROWS: page * QUALITY_PAGE_ROWS]
     columns = participant_columns(report, shown.tolist())
-    medians = report.median_response_ms[np.isfinite(report.median_response_ms)]
+    # whole ms, as participants.csv gives them (round half to even, as Python's round)
+    medians = np.round(report.median_response_ms[np.isfinite(report.median_response_ms)])
     return {
         "target": rs.study.target_participants,
         "orders": _orders(rs, crowd.order_counts(rows)),

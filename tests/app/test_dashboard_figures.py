@@ -1,18 +1,29 @@
-"""The dashboard's incremental aggregates equal the figures computed from every export row."""
+"""The dashboard's incremental aggregates (label tallies, status counts, the quality overview) equal the
+figures computed from every export row."""
 
 from __future__ import annotations
 
+import random
 from collections import Counter
 from datetime import datetime, timedelta, timezone
 
+import numpy as np
+import pytest
 from alembic import command
+from fastapi.testclient import TestClient
 from sqlalchemy import text
 
 from app.core.db import alembic_config
 from app.export import export_label_rows, export_participant_rows
+from app.main import create_app
+from app.services import overview
+from app.services.crowd_quality import ALPHA_RESAMPLES, ALPHA_SEED
 from app.services.dashboard import STATUSES, DashboardFigures, action_figures
+from pipeline.quality import FLAGS, LABEL_CODES, krippendorff_alpha, reliability_matrix
 from pipeline.study import load_study
-from tests.app.utils.participants import admin_headers, every_action, label_all, mturk_ids, start_participant
+from tests.app.utils.participants import (
+    admin_headers, every_action, label_all, label_each, mturk_ids, start_participant,
+)
 
 
 def analysed(skip: int = 0) -> int:
@@ -112,3 +123,163 @@ def test_migration_0003_counts_the_labels_that_were_there(tmp_path, app, client)
     now = datetime.now(timezone.utc)
     assert incremental(app, False, now) == from_export_rows(app, False, now)
     assert incremental(app, False, now)["n_labels"] == analysed()
+
+
+# --- the quality overview: the incremental arrays give exactly what the full export gives ----------------------
+
+NOT_SURE_STUDY = load_study().model_copy(update={"allow_not_sure": True})
+
+
+def play_random_crowd(client, rng: random.Random, tag: str, n: int) -> None:
+    """``n`` participants of every kind through the API: MTurk, Prolific and debug ones; comprehension
+    right, wrong once, or wrong twice (screened out); careful, speeding, straightlining, not-sure and
+    catch-failing answers with changes of mind; abandoned halfway, completed, or handed back."""
+    study = NOT_SURE_STUDY
+    check = study.checks.comprehension
+    right, wrong = check.correct, (check.correct + 1) % len(check.choices)
+    actions = study.shown_actions()
+    for i in range(n):
+        kind = rng.choice(["mturk", "mturk", "prolific", "debug"])
+        ids = (mturk_ids(f"{tag}W{i}", f"{tag}A{i}") if kind == "mturk"
+               else {"prolific_pid": f"{tag}P{i}", "study_id": "S", "session_id": f"{tag}S{i}"} if kind == "prolific"
+               else {})
+        s = start_participant(client, kind, **ids)
+        plan = rng.choice(["none", "right", "wrong_right", "screened"])
+        for choice in {"none": [], "right": [right], "wrong_right": [wrong, right], "screened": [wrong, wrong]}[plan]:
+            assert client.post("/api/comprehension", json={"choice": choice}, headers=s["headers"]).status_code == 200
+        if plan == "screened":
+            continue
+        style = rng.choice(["careful", "careful", "speeder", "straight", "unsure", "catch_fail"])
+        stop = len(actions) if rng.random() < 0.7 else rng.randrange(len(actions))
+        for a in actions[:stop]:
+            label = {"straight": "good", "unsure": rng.choice(["not_sure", "good"])}.get(
+                style, rng.choice(["good", "bad"]))
+            if a.role == "catch":
+                label = ("bad" if a.expected_label == "good" else "good") if style == "catch_fail" else a.expected_label
+            ms = rng.randrange(20, 140) if style == "speeder" else rng.randrange(150, 4000)
+            assert client.put(f"/api/labels/{a.clip}/{a.step}", json={"label": label, "response_ms": ms},
+                              headers=s["headers"]).status_code == 200
+        for a in rng.sample(actions[:stop], min(stop, rng.randrange(3))):  # changes of mind
+            assert client.put(f"/api/labels/{a.clip}/{a.step}", json={"label": rng.choice(["good", "bad"]),
+                              "response_ms": rng.randrange(150, 4000)}, headers=s["headers"]).status_code == 200
+        if stop == len(actions) and rng.random() < 0.8:
+            assert client.post("/api/complete", headers=s["headers"]).status_code == 200
+            if rng.random() < 0.5:
+                assert client.post("/api/submitted", headers=s["headers"]).status_code == 200
+
+
+def export_alpha(participants: list[dict], labels: list[dict]):
+    """Krippendorff's alpha of the not excluded, non-debug participants from the export rows alone."""
+    analysed = {(a.clip, a.step): j for j, a in enumerate(NOT_SURE_STUDY.labelled_actions())}
+    kept = {p["participant"]: i for i, p in enumerate(q for q in participants if not q["excluded"] and not q["debug"])}
+    rows = [r for r in labels if r["participant"] in kept and (r["clip"], r["step"]) in analysed]
+    matrix = reliability_matrix(np.array([kept[r["participant"]] for r in rows], dtype=np.int64),
+                                np.array([analysed[(r["clip"], r["step"])] for r in rows], dtype=np.int64),
+                                np.array([LABEL_CODES[r["label"]] for r in rows], dtype=np.int64),
+                                len(kept), len(analysed))
+    return krippendorff_alpha(matrix, seed=ALPHA_SEED, n_resamples=ALPHA_RESAMPLES)
+
+
+def assert_overview_is_the_exports(app, include_debug: bool, now: datetime) -> dict:
+    """Every participant's quality row, every count and figure of the overview equal the export's."""
+    rs = app.state.running_study
+    with app.state.sessionmaker() as db:
+        figures = app.state.dashboard.figures(db, include_debug=include_debug, abandon_minutes=30, now=now)
+        everyone = export_participant_rows(db, include_debug=include_debug, abandon_minutes=30, now=now)
+        labels = export_label_rows(db, include_debug=include_debug, abandon_minutes=30, now=now)
+    ov = figures["overview"]
+    mine = [p for p in everyone if p["study_digest"] == rs.digest]  # the running definition's crowd
+    pseudonyms = {p["participant"] for p in mine}
+    my_labels = [r for r in labels if r["participant"] in pseudonyms]
+    assert ov["n_matching"] == len(mine) and len(ov["quality_rows"]) == len(mine)
+    assert {p["participant"]: p for p in ov["quality_rows"]} == {p["participant"]: p for p in mine}
+    # excluded first, then flagged, newest first within each
+    arrival = {p["participant"]: k for k, p in enumerate(mine)}
+    ranks = [(int(p["excluded"]) + bool(p["flags"]), arrival[p["participant"]]) for p in ov["quality_rows"]]
+    assert ranks == sorted(ranks, reverse=True)
+    assert ov["flag_counts"] == {name: sum(bool(p[f"flag_{name}"]) for p in mine) for name in FLAGS}
+    assert ov["excluded"] == sum(bool(p["excluded"]) for p in mine)
+    orders = Counter(p["clip_order"] for p in mine)
+    assert {o["order"]: o["n"] for o in ov["orders"]} == {o["order"]: orders.get(o["order"], 0) for o in ov["orders"]}
+    assert ov["response_times"] == overview._histogram(
+        [r["response_ms"] for r in my_labels if r["role"] != "practice"], NOT_SURE_STUDY.checks.quality.speeding_floor_ms)
+    assert ov["median_times"] == overview._histogram(
+        [p["median_response_ms"] for p in mine if p["median_response_ms"] is not None],
+        NOT_SURE_STUDY.checks.quality.speeding_median_ms)
+    assert ov["agreement_current"] and ov["agreement"] == export_alpha(mine, my_labels)
+    study_rows = [p for p in everyone if p["study_id"] == rs.study.id]  # status counts cover the study id
+    status = Counter(p["status"] for p in study_rows)
+    handed_back = sum(p["status"] == "submitted" and p["outcome"] != "screened_out" for p in study_rows)
+    expected = {"started": len(study_rows), "finished": status["completed"] + handed_back,
+                "handed_back": handed_back, "screened_out": sum(p["outcome"] == "screened_out" for p in study_rows),
+                "in_progress": status["started"], "abandoned": status["abandoned"], "previewed": rs.preview_views}
+    assert {s["key"]: s["n"] for s in ov["statuses"]} == expected and ov["total"] == len(study_rows)
+    return ov
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_quality_overview_equals_quality_flags_over_the_full_export(settings, app, client, monkeypatch, seed):
+    """Randomised crowds (with a participant of another study definition in the same database), before
+    and after a restart and after more changes, with and without debug participants, now and 31 min later."""
+    monkeypatch.setattr("app.services.dashboard.STATUS_REFRESH_S", 0.0)
+    monkeypatch.setattr("app.services.overview.QUALITY_PAGE_ROWS", 1000)
+    label_all(client, start_participant(client, **mturk_ids("OTHER", "A0")), "good")  # another definition
+    rng = random.Random(seed)
+    other = create_app(settings.model_copy(update={"DATA_DIR": settings.DATA_DIR / "unsure"}), study=NOT_SURE_STUDY,
+                       media=app.state.running_study.media)
+    try:
+        with TestClient(other) as unsure:
+            now = datetime.now(timezone.utc)
+            play_random_crowd(unsure, rng, "a", 10)
+            for include_debug in (False, True):
+                assert_overview_is_the_exports(other, include_debug, now)
+            other.state.dashboard = DashboardFigures(other.state.running_study)  # a restart
+            play_random_crowd(unsure, rng, "b", 8)
+            with other.state.sessionmaker() as db:
+                other.state.dashboard.warm_up(db)
+            play_random_crowd(unsure, rng, "c", 6)
+            for include_debug in (False, True):
+                for when in (now, now + timedelta(minutes=31)):
+                    ov = assert_overview_is_the_exports(other, include_debug, when)
+            assert sum(ov["flag_counts"].values()) > 0 and ov["n_matching"] >= 20
+    finally:
+        other.state.engine.dispose()
+
+
+def careful(a) -> str:
+    """A careful participant's answer: right on catch actions, not the same on every move."""
+    return a.expected_label if a.role == "catch" else ("good" if a.step % 2 else "bad")
+
+
+def test_the_quality_table_pages_flagged_participants_first_with_exact_counts(client, app, monkeypatch):
+    monkeypatch.setattr("app.services.overview.QUALITY_PAGE_ROWS", 2)
+    for n in range(5):  # the 2nd and 4th straightline (excluded), the others answer carefully
+        s = start_participant(client, **mturk_ids(f"PG{n}", f"A{n}"))
+        label_each(client, s, careful if n % 2 == 0 else (lambda a: a.expected_label if a.role == "catch" else "good"))
+    pages = []
+    for page in (1, 2, 3):
+        html = " ".join(client.get(f"/admin?page={page}", headers=admin_headers()).text.split())
+        assert "of 5, excluded ones first" in html and f"(page {page} of 3;" in html
+        pages.append(html.count('<tr class="quality-row">'))
+        if page == 1:
+            assert html.count("<td>yes: straightlining") == 2 and 'href="/admin?page=2&amp;refresh=60"' in html
+    assert pages == [2, 2, 1]
+    assert client.get("/admin?page=99", headers=admin_headers()).text.count("(page 3 of 3;") == 1
+    excluded = " ".join(client.get("/admin?flag=excluded&page=1", headers=admin_headers()).text.split())
+    assert "Participants 1–2 of 2 with this flag" in excluded
+
+
+def test_the_agreement_of_a_large_crowd_is_computed_in_the_background_and_shows_its_age(client, app, monkeypatch):
+    monkeypatch.setattr("app.services.dashboard.SYNC_AGREEMENT_RATERS", 1)
+    for n in range(3):  # careful answers (no flag excludes them)
+        label_each(client, start_participant(client, **mturk_ids(f"AG{n}", f"A{n}")), careful)
+    dashboard = app.state.dashboard
+    with app.state.sessionmaker() as db:
+        first = dashboard.figures(db, include_debug=False, abandon_minutes=30)["overview"]
+        assert first["agreement"] is None  # not on the request: being computed
+        dashboard._agreement_jobs[False].join(timeout=60)
+        done = dashboard.figures(db, include_debug=False, abandon_minutes=30)["overview"]
+    assert done["agreement_current"] and done["agreement"].n_raters == 3
+    label_each(client, start_participant(client, **mturk_ids("AG9", "A9")), careful)
+    html = " ".join(client.get("/admin?refresh=0", headers=admin_headers()).text.split())
+    assert "labels have changed since, and it is being recomputed" in html and "Krippendorff's α (nominal" in html

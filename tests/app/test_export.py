@@ -1,4 +1,5 @@
-"""Label and participant exports: contract fields, debug exclusion, hashed or raw IDs."""
+"""Label, participant and playback-failure exports: contract fields, debug exclusion, hashed or raw IDs,
+the newest participants alone."""
 
 import csv
 import io
@@ -6,7 +7,10 @@ import json
 
 import pytest
 
-from app.export import LABEL_FIELDS, export_label_rows, export_participant_rows
+from app.export import (
+    LABEL_FIELDS, PLAYBACK_FAILURE_FIELDS, export_label_rows, export_participant_rows, export_playback_failures,
+)
+from pipeline.study import load_study
 from tests.app.utils.participants import admin_headers, every_action, label_all, mturk_ids, start_participant
 
 CONTRACT_FIELDS = (
@@ -97,3 +101,38 @@ def test_csv_cells_leave_numbers_and_plain_text_alone():
     from app.export import csv_cell
 
     assert [csv_cell(v) for v in (-3, 2.5, "good", "a=b", True, None)] == [-3, 2.5, "good", "a=b", "true", None]
+
+
+def test_playback_failures_are_exported_with_their_clip_and_reason(client, db):
+    s = start_participant(client, **mturk_ids(worker="PBW1"))
+    debug = start_participant(client, platform="debug")
+    for who, reason in ((s, "MEDIA_ERR_SRC_NOT_SUPPORTED"), (debug, "no frame within 15 s")):
+        assert client.post("/api/playback-failures", json={"clip": 1, "step": 0, "reason": reason},
+                           headers=who["headers"]).status_code in (200, 201)
+    rows = export_playback_failures(db)
+    assert len(rows) == 1 and list(rows[0]) == list(PLAYBACK_FAILURE_FIELDS)
+    path = next(a.path for a in load_study().shown_actions() if (a.clip, a.step) == (1, 0))
+    assert (rows[0]["participant"], rows[0]["clip"], rows[0]["path"], rows[0]["step"], rows[0]["reason"]) == \
+        (s["participant"], 1, path, 0, "MEDIA_ERR_SRC_NOT_SUPPORTED")
+    assert rows[0]["created_at"].endswith("Z")
+    assert export_playback_failures(db, raw_ids=True)[0]["participant"] == "PBW1"
+    assert len(export_playback_failures(db, include_debug=True)) == 2
+    r = client.get("/admin/export/playback_failures.csv", headers=admin_headers())
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    table = list(csv.DictReader(io.StringIO(r.text)))
+    assert [row["reason"] for row in table] == ["MEDIA_ERR_SRC_NOT_SUPPORTED"] and list(table[0]) == list(PLAYBACK_FAILURE_FIELDS)
+    assert client.get("/admin/export/playback_failures.csv").status_code == 401
+
+
+def test_the_latest_participant_rows_are_the_newest_of_the_full_export_read_alone(client, db):
+    for n in range(5):
+        label_all(client, start_participant(client, **mturk_ids(worker=f"LW{n}", assignment=f"A{n}")), skip=n)
+    everyone = export_participant_rows(db)
+    newest = export_participant_rows(db, latest=2)
+    quality_columns = {"median_response_ms", "share_below_floor", "catch_failures", "catch_answered", "agreement",
+                       "agreement_n", "flags", "excluded", "exclusion_reasons"} | {c for c in everyone[0] if c.startswith("flag_")}
+    expected = [{k: v for k, v in p.items() if k not in quality_columns} for p in everyone[::-1][:2]]
+    assert newest == expected and [p["labels"] for p in newest] == [11, 12]
+    picked = export_participant_rows(db, ids=[3, 1], quality={3: {"flags": "x"}})
+    assert [p["participant"] for p in picked] == [everyone[2]["participant"], everyone[0]["participant"]]
+    assert picked[0]["flags"] == "x" and "flags" not in picked[1]
