@@ -161,7 +161,8 @@ class QualityReport:
     """bool: some flag in ``rules.exclude`` is raised"""
     rules: QualityRules
     reasons: list[list[str]] = field(default_factory=list)
-    """the raised flags of each participant that exclude it, in FLAGS order"""
+    """the raised flags of each participant that exclude it, in FLAGS order (participants with the
+    same reasons share one list: read, do not change)"""
 
     def exclusion_counts(self) -> dict[str, int]:
         """Participants each excluding flag removes (one participant can count under several)."""
@@ -213,13 +214,14 @@ def quality_flags(table: QualityTable, rules: QualityRules) -> QualityReport:
     for name in rules.exclude:
         excluded |= flags[name]
     # each participant's reasons by the bit pattern of its excluding flags: one list per pattern
-    # that occurs, not one per participant and flag (0.3 s at 100,000 participants)
+    # that occurs, shared by the participants with that pattern, not one per participant and flag
+    # (0.3 s at 100,000 participants)
     excluding = [name for name in FLAGS if name in rules.exclude]
     pattern = np.zeros(n, dtype=np.int64)
     for bit, name in enumerate(excluding):
         pattern |= flags[name].astype(np.int64) << bit
     names = {int(m): [name for bit, name in enumerate(excluding) if m >> bit & 1] for m in np.unique(pattern)}
-    reasons = [list(names[m]) for m in pattern.tolist()]
+    reasons = [names[m] for m in pattern.tolist()]
     return QualityReport(median_response_ms=median, share_below_floor=share, catch_failures=catch_failures,
                          catch_answered=catch_answered, agreement=agreement, agreement_n=agreement_n,
                          flags=flags, excluded=excluded, rules=rules, reasons=reasons)

@@ -10,7 +10,7 @@ import math
 import time
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import case, func, select
 
 from app.models import Label, Participant
 from app.services.participants import seconds_since
@@ -29,6 +29,8 @@ ALPHA_RESAMPLES = 1000
 UNANSWERED = -2
 #: seconds a participant id that was skipped over (PostgreSQL hands out ids before commit) is looked for again
 PARTICIPANT_GAP_SECONDS = 60.0
+#: clip * _KEY + step: one integer per shown action (a study has far fewer than 1,000 steps per clip)
+_KEY = 1000
 _PARTICIPANT_COLUMNS = (Participant.id, Participant.study_digest, Participant.platform, Participant.clip_order,
                         Participant.status, Participant.comprehension_attempts, Participant.comprehension_passed,
                         Participant.outcome, Participant.created_at, Participant.completed_at)
@@ -81,19 +83,34 @@ class CrowdQuality:
         return len(self.ids_)
 
     def load(self, db) -> None:
-        """Every participant of the study definition and their current labels (once, at start)."""
-        self._read_participants(db, select(*_PARTICIPANT_COLUMNS).order_by(Participant.id))
-        self._max_id = db.execute(select(func.max(Participant.id))).scalar() or 0
-        query = (select(Label.participant_id, Label.clip, Label.step, Label.label, Label.response_ms, Label.revision)
+        """Every participant of the study definition and their current labels (once, at start).
+
+        Core statements on the session's connection, labels fetched as plain integer tuples into
+        one array: the ORM's row objects made this 15 s at 1.5 M labels (under load)."""
+        conn = db.connection()
+        self._read_participants(conn, select(*_PARTICIPANT_COLUMNS).where(Participant.study_digest == self._rs.digest)
+                                .order_by(Participant.id))
+        self._max_id = conn.execute(select(func.max(Participant.id))).scalar() or 0
+        code = case(*((Label.label == text, value) for text, value in LABEL_CODES.items()), else_=UNANSWERED)
+        query = (select(Label.participant_id, Label.clip * _KEY + Label.step, code, Label.response_ms, Label.revision)
                  .join(Participant, Participant.id == Label.participant_id)
                  .where(Participant.study_digest == self._rs.digest))
-        rows = db.execute(query).all()
-        if rows:
-            pid, clip, step, label, ms, revision = (list(c) for c in zip(*rows))
-            r = np.array([self._row[i] for i in pid], dtype=np.int64)
-            j = np.array([self._column[key] for key in zip(clip, step)], dtype=np.int64)
-            self.labels_[r, j] = [LABEL_CODES[x] for x in label]
-            self.response_ms_[r, j], self.revision_[r, j] = ms, revision
+        # the DBAPI cursor's plain tuples: SQLAlchemy's result rows cost 4 s more at 1.5 M labels
+        # (the only bound value is the digest, a hex string, so binding it literally is safe)
+        cursor = conn.connection.dbapi_connection.cursor()
+        try:
+            cursor.execute(str(query.compile(dialect=conn.dialect, compile_kwargs={"literal_binds": True})))
+            rows = np.array(cursor.fetchall(), dtype=np.int64).reshape(-1, 5)
+        finally:
+            cursor.close()
+        if len(rows):
+            row_of = np.full(max(self._row) + 1, -1, dtype=np.int64)
+            row_of[list(self._row)] = list(self._row.values())
+            column_of = np.full(max(self._column)[0] * _KEY + _KEY, -1, dtype=np.int64)
+            for (clip, step), j in self._column.items():
+                column_of[clip * _KEY + step] = j
+            r, j = row_of[rows[:, 0]], column_of[rows[:, 1]]
+            self.labels_[r, j], self.response_ms_[r, j], self.revision_[r, j] = rows[:, 2], rows[:, 3], rows[:, 4]
         self.loaded = True
         self.version += 1
 
@@ -112,6 +129,7 @@ class CrowdQuality:
     def refresh_participants(self, db) -> None:
         """New participants, the started ones and those that stopped being started since the last look;
         then the events of participants that were not read yet."""
+        db = db.connection()  # Core rows: the ORM's cost a second per 100,000
         was_open = {self.ids_[r] for r in np.flatnonzero(self.open_).tolist()}
         newest = self._max_id
         seen = self._read_participants(db, select(*_PARTICIPANT_COLUMNS).where(

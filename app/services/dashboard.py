@@ -30,6 +30,7 @@ import time
 from collections import Counter
 from datetime import datetime, timedelta, timezone
 
+import numpy as np
 from sqlalchemy import Integer, String, Text, case, column, exists, func, select, table
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import aliased
@@ -82,8 +83,10 @@ class DashboardFigures:
         self._pages: dict[tuple[bool, int], tuple[float, bytes]] = {}
         #: the study definition's participants and labels as arrays (app.services.crowd_quality)
         self.crowd = CrowdQuality(rs)
-        #: include_debug -> ((crowd version, include_debug), report)
-        self._reports: dict[bool, tuple[tuple, QualityReport]] = {}
+        #: include_debug -> ((crowd version, include_debug), crowd rows, report)
+        self._reports: dict[bool, tuple[tuple, np.ndarray, QualityReport]] = {}
+        #: (crowd version, include_debug, flag, page, agreement's time and currency) -> study_overview
+        self._overviews: dict[tuple, dict] = {}
         #: include_debug -> (key, Agreement, epoch s computed)
         self._agreements: dict[bool, tuple[tuple, Agreement, float]] = {}
         self._agreement_jobs: dict[bool, threading.Thread] = {}
@@ -108,7 +111,7 @@ class DashboardFigures:
         arrays) and the flags, at start, so that the first dashboard request answers in time."""
         with self._lock:
             self._follow(db)
-            self._report(self.crowd.crowd(False), False)
+            self._overview(False, None, 1)
 
     def _follow(self, db) -> None:
         """Catch the tallies and the crowd up with what was written since the last look."""
@@ -129,10 +132,7 @@ class DashboardFigures:
                 if (clip, step) in by_action and (include_debug or not debug):
                     by_action[(clip, step)][label] += n
             counts = self._status_counts(db, abandon_minutes, now)
-            rows = self.crowd.crowd(include_debug)
-            report = self._report(rows, include_debug)
-            agreement = self._agreement(rows, report, include_debug)
-            quality = study_overview(self._rs, self.crowd, rows, report, agreement, flag=flag, page=page)
+            quality = dict(self._overview(include_debug, flag, page))
         statuses = Counter()
         for (status, screened, debug), n in counts.items():
             if include_debug or not debug:
@@ -144,20 +144,34 @@ class DashboardFigures:
         # only the rows shown are read: the newest participants, and the quality table's page
         quality["quality_rows"] = export_participant_rows(
             db, include_debug=include_debug, abandon_minutes=abandon_minutes, now=now,
-            ids=[self.crowd.ids_[r] for r in quality.pop("page_rows")], quality=quality.pop("page_columns"))
+            ids=list(quality["page_columns"]), quality=quality["page_columns"])
         participants = export_participant_rows(db, include_debug=include_debug, abandon_minutes=abandon_minutes,
                                                now=now, latest=LATEST_PARTICIPANTS)
         return {**action_figures(self._rs, by_action), "by_status": by_status, "participants": participants,
                 "n_participants": sum(by_status[s] for s in STATUSES if s != "previewed"), "overview": quality}
 
-    def _report(self, rows, include_debug: bool) -> QualityReport:
-        """The crowd's flags, recomputed only when the crowd changed."""
+    def _overview(self, include_debug: bool, flag: str | None, page: int) -> dict:
+        """study_overview of the crowd, recomputed only when the crowd or its agreement changed."""
+        # without debug participants both crowds are the same: one computation serves both
+        include_debug = include_debug and bool(self.crowd.debug_[: self.crowd.n_rows].any())
+        rows, report = self._report(include_debug)
+        agreement = self._agreement(rows, report, include_debug)
+        key = (self.crowd.version, include_debug, flag, page, agreement["computed_at"], agreement["current"])
+        if self._overviews.get(key) is None:
+            if len(self._overviews) >= 16:
+                self._overviews.clear()
+            self._overviews[key] = study_overview(self._rs, self.crowd, rows, report, agreement, flag=flag, page=page)
+        return self._overviews[key]
+
+    def _report(self, include_debug: bool) -> tuple[np.ndarray, QualityReport]:
+        """The crowd's rows and flags, recomputed only when the crowd changed."""
         key = (self.crowd.version, include_debug)
         cached = self._reports.get(include_debug)
         if cached is None or cached[0] != key:
-            cached = (key, self.crowd.report(rows))
+            rows = self.crowd.crowd(include_debug)
+            cached = (key, rows, self.crowd.report(rows))
             self._reports[include_debug] = cached
-        return cached[1]
+        return cached[1], cached[2]
 
     def _agreement(self, rows, report: QualityReport, include_debug: bool) -> dict:
         """{"agreement": Agreement or None, "computed_at": epoch s or None, "current": bool} of the

@@ -43,8 +43,8 @@ def study_overview(rs: RunningStudy, crowd: CrowdQuality, rows: np.ndarray, repo
 
     ``flag``: list only participants with this flag raised (a FLAGS name, "excluded" or "any"; None:
     everyone), excluded ones first, then flagged ones, newest first within each, QUALITY_PAGE_ROWS
-    to a ``page`` (1-based). ``page_rows`` are the CrowdQuality rows of the page and
-    ``page_columns`` their quality columns by participant id, for export_participant_rows.
+    to a ``page`` (1-based). ``page_columns``: the page's participant ids, in order, to their
+    quality columns, for export_participant_rows.
     """
     rules = rs.study.checks.quality
     raised = np.zeros(len(rows), dtype=bool)
@@ -72,7 +72,6 @@ def study_overview(rs: RunningStudy, crowd: CrowdQuality, rows: np.ndarray, repo
         "exclude_rules": rules.exclude,
         "flag_filter": flag,
         "n_matching": len(ordered), "page": page, "pages": pages, "page_size": QUALITY_PAGE_ROWS,
-        "page_rows": rows[shown].tolist(),
         "page_columns": {int(ids[i]): c for i, c in zip(shown.tolist(), columns)},
         "agreement": agreement["agreement"],
         "agreement_computed_at": agreement["computed_at"],

@@ -271,12 +271,14 @@ def test_the_quality_table_pages_flagged_participants_first_with_exact_counts(cl
 
 def test_the_agreement_of_a_large_crowd_is_computed_in_the_background_and_shows_its_age(client, app, monkeypatch):
     monkeypatch.setattr("app.services.dashboard.SYNC_AGREEMENT_RATERS", 1)
+    monkeypatch.setattr("app.services.dashboard.AGREEMENT_REFRESH_S", 0.0)
     for n in range(3):  # careful answers (no flag excludes them)
         label_each(client, start_participant(client, **mturk_ids(f"AG{n}", f"A{n}")), careful)
     dashboard = app.state.dashboard
     with app.state.sessionmaker() as db:
         first = dashboard.figures(db, include_debug=False, abandon_minutes=30)["overview"]
-        assert first["agreement"] is None  # not on the request: being computed
+        # not on the request: the last one (of the empty crowd at start) is shown while it is computed
+        assert not first["agreement_current"] and first["agreement"].n_raters == 0
         dashboard._agreement_jobs[False].join(timeout=60)
         done = dashboard.figures(db, include_debug=False, abandon_minutes=30)["overview"]
     assert done["agreement_current"] and done["agreement"].n_raters == 3
