@@ -7,6 +7,8 @@ rows (app.services.quality.rows_quality); tests/app/test_dashboard_quality.py ho
 from __future__ import annotations
 
 import math
+import multiprocessing
+import os
 import time
 
 import numpy as np
@@ -239,3 +241,33 @@ class CrowdQuality:
 def agreement_of(matrix: np.ndarray) -> Agreement:
     """Krippendorff's alpha of a reliability matrix, with the dashboard's seeded bootstrap."""
     return krippendorff_alpha(matrix, seed=ALPHA_SEED, n_resamples=ALPHA_RESAMPLES)
+
+
+def agreement_in_a_child_process(matrix: np.ndarray, timeout_s: float = 600.0) -> Agreement | None:
+    """:func:`agreement_of` ``matrix``, computed in a spawned process at nice 19, so that its seconds
+    of CPU neither hold this process's GIL nor outrank the server; None if the child failed.
+
+    A process of its own (not a pool): if the server dies, the child finishes, fails to send, and exits.
+    """
+    context = multiprocessing.get_context("spawn")  # never fork a process that has threads
+    receiver, sender = context.Pipe(duplex=False)
+    child = context.Process(target=_agreement_child, args=(sender, matrix), daemon=True, name="dashboard-agreement")
+    child.start()
+    sender.close()
+    try:
+        return receiver.recv() if receiver.poll(timeout_s) else None
+    except EOFError:  # the child died before it answered
+        return None
+    finally:
+        receiver.close()
+        child.join(timeout=5)
+        if child.is_alive():
+            child.kill()
+
+
+def _agreement_child(sender, matrix: np.ndarray) -> None:
+    os.nice(19)
+    try:
+        sender.send(agreement_of(matrix))
+    finally:
+        sender.close()

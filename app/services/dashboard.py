@@ -24,7 +24,6 @@ One ``DashboardFigures`` per app (per worker process); requests share it under a
 from __future__ import annotations
 
 import json
-import os
 import threading
 import time
 from collections import Counter
@@ -38,7 +37,7 @@ from sqlalchemy.orm import aliased
 from app.core.db import write_transaction
 from app.export import export_participant_rows
 from app.models import Label, LabelEvent, Participant
-from app.services.crowd_quality import CrowdQuality, agreement_of
+from app.services.crowd_quality import CrowdQuality, agreement_in_a_child_process, agreement_of
 from app.services.overview import status_lines, study_overview
 from app.services.study import RunningStudy
 from pipeline.quality import Agreement, QualityReport
@@ -177,9 +176,10 @@ class DashboardFigures:
         """{"agreement": Agreement or None, "computed_at": epoch s or None, "current": bool} of the
         participants no rule excludes (the replay's crowd).
 
-        Recomputed when the crowd changed: here for a crowd of up to SYNC_AGREEMENT_RATERS, else by
-        one background thread at most every AGREEMENT_REFRESH_S (its 1,000 resamples take seconds at
-        100,000 participants), the page showing the last result and its age meanwhile.
+        Recomputed when the crowd changed: here for a crowd of up to SYNC_AGREEMENT_RATERS, else at most
+        every AGREEMENT_REFRESH_S in a child process at nice 19 (its 1,000 resamples take seconds of CPU
+        at 100,000 participants: a thread would hold the GIL against participants' requests), the
+        page showing the last result and its age meanwhile.
         """
         key = (self.crowd.version, include_debug)
         last = self._agreements.get(include_debug)
@@ -195,10 +195,10 @@ class DashboardFigures:
             matrix = self.crowd.reliability(kept)  # a copy: the thread never sees the arrays change
 
             def compute() -> None:
-                _lower_this_threads_priority()
-                result = agreement_of(matrix)
-                with self._lock:
-                    self._agreements[include_debug] = (key, result, time.time())
+                result = agreement_in_a_child_process(matrix)
+                if result is not None:
+                    with self._lock:
+                        self._agreements[include_debug] = (key, result, time.time())
 
             job = threading.Thread(target=compute, name="dashboard-agreement", daemon=True)
             self._agreement_jobs[include_debug] = job
@@ -348,10 +348,3 @@ def action_figures(rs: RunningStudy, by_action: dict[tuple[int, int], Counter]) 
 def _share(k: int, n: int) -> float | None:
     return round(100 * k / n, 1) if n else None
 
-
-def _lower_this_threads_priority() -> None:
-    """Run the calling thread at nice 19 (Linux gives each thread its own): participants' requests first."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
-    except (AttributeError, OSError):  # not Linux, or not permitted: run at the process's priority
-        pass
