@@ -284,9 +284,18 @@ def _shown_actions(db) -> dict[str, dict[tuple[int, int], LabelledAction]]:
     return {digest: _actions_of(study) for digest, study in _studies_by_digest(db).items()}
 
 
+#: digest -> its validated definition (a digest names one definition for good; validating costs ms each)
+_DEFINITIONS: dict[str, StudyDefinition] = {}
+
+
 def _studies_by_digest(db) -> dict[str, StudyDefinition]:
-    return {digest: StudyDefinition.model_validate(definition)
-            for digest, definition in db.execute(select(StudyMeta.digest, StudyMeta.definition)).all()}
+    digests = db.execute(select(StudyMeta.digest)).scalars().all()
+    missing = [d for d in digests if d not in _DEFINITIONS]
+    if missing:
+        for digest, definition in db.execute(select(StudyMeta.digest, StudyMeta.definition)
+                                             .where(StudyMeta.digest.in_(missing))).all():
+            _DEFINITIONS[digest] = StudyDefinition.model_validate(definition)
+    return {digest: _DEFINITIONS[digest] for digest in digests}
 
 
 def _person(p: dict, raw_ids: bool) -> str:

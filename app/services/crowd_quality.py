@@ -245,15 +245,21 @@ def agreement_of(matrix: np.ndarray) -> Agreement:
 
 def agreement_in_a_child_process(matrix: np.ndarray, timeout_s: float = 600.0) -> Agreement | None:
     """:func:`agreement_of` ``matrix``, computed in a spawned process at nice 19, so that its seconds
-    of CPU neither hold this process's GIL nor outrank the server; None if the child failed.
+    of CPU neither hold this process's GIL nor outrank the server; None if no child could be started
+    or it failed.
 
     A process of its own (not a pool): if the server dies, the child finishes, fails to send, and exits.
     """
     context = multiprocessing.get_context("spawn")  # never fork a process that has threads
     receiver, sender = context.Pipe(duplex=False)
     child = context.Process(target=_agreement_child, args=(sender, matrix), daemon=True, name="dashboard-agreement")
-    child.start()
-    sender.close()
+    try:
+        child.start()
+    except (OSError, RuntimeError, AttributeError):  # no processes left, or a __main__ that cannot be re-imported
+        receiver.close()
+        return None
+    finally:
+        sender.close()
     try:
         return receiver.recv() if receiver.poll(timeout_s) else None
     except EOFError:  # the child died before it answered

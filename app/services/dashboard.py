@@ -57,7 +57,6 @@ AGREEMENT_REFRESH_S = 30.0
 GAP_SECONDS = 60.0
 
 _DEBUG = case((Participant.platform == "debug", 1), else_=0)
-_SCREENED = case((Participant.outcome == "screened_out", 1), else_=0)
 #: migration 0003's tables: the tallies a server last saved, and the last label event they include
 TALLIES = table("dashboard_tallies", column("study_id", String), column("clip", Integer), column("step", Integer),
                 column("label", String), column("debug", Integer), column("n", Integer))
@@ -196,9 +195,10 @@ class DashboardFigures:
 
             def compute() -> None:
                 result = agreement_in_a_child_process(matrix)
-                if result is not None:
-                    with self._lock:
-                        self._agreements[include_debug] = (key, result, time.time())
+                if result is None:  # no child process to be had: here, then, at the same seed
+                    result = agreement_of(matrix)
+                with self._lock:
+                    self._agreements[include_debug] = (key, result, time.time())
 
             job = threading.Thread(target=compute, name="dashboard-agreement", daemon=True)
             self._agreement_jobs[include_debug] = job
@@ -304,9 +304,12 @@ class DashboardFigures:
             if minutes == abandon_minutes and time.monotonic() - when < STATUS_REFRESH_S:
                 return counts
         study = Participant.study_id == self._rs.study.id
-        counts = Counter({(status, screened, debug): n for status, screened, debug, n in db.execute(
-            select(Participant.status, _SCREENED, _DEBUG, func.count()).where(study)
-            .group_by(Participant.status, _SCREENED, _DEBUG))})
+        counts = Counter()
+        # grouped by the raw columns, which migration 0007's index covers, then folded
+        for status, outcome, platform, n in db.execute(
+                select(Participant.status, Participant.outcome, Participant.platform, func.count()).where(study)
+                .group_by(Participant.status, Participant.outcome, Participant.platform)):
+            counts[(status, int(outcome == "screened_out"), int(platform == "debug"))] += n
         cutoff = now - timedelta(minutes=abandon_minutes)
         recent_label = exists().where(Label.participant_id == Participant.id, Label.updated_at >= cutoff)
         for debug, n in db.execute(
