@@ -24,6 +24,7 @@ One ``DashboardFigures`` per app (per worker process); requests share it under a
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections import Counter
@@ -49,6 +50,12 @@ STATUS_REFRESH_S = 5.0
 FIGURES_MAX_AGE_S = 2.0
 #: newest participants listed on the page
 LATEST_PARTICIPANTS = 100
+#: largest crowd whose flags are recomputed on every change; larger ones at most every QUALITY_REFRESH_S
+EXACT_QUALITY_ROWS = 20_000
+#: seconds the flags of a larger crowd may be old while labels keep changing
+QUALITY_REFRESH_S = 10.0
+#: seconds between saves of the tallies while labels keep changing
+SAVE_EVERY_S = 30.0
 #: largest crowd whose agreement bootstrap runs on the request (a few ms); larger ones run in the background
 SYNC_AGREEMENT_RATERS = 2_000
 #: seconds between background recomputations of the agreement while labels keep changing
@@ -75,14 +82,15 @@ class DashboardFigures:
         self._last_event_id: int | None = None
         #: event id -> time (s since the epoch) it was found missing: kept across restarts
         self._gaps: dict[int, float] = {}
+        self._saved_at = -math.inf  # time.monotonic() of the last save of the tallies
         self._status: tuple[float, int, Counter] | None = None  # (when, abandon_minutes, counts)
         self._page_lock = threading.Lock()
         #: (include_debug, abandon_minutes) -> (when, the rendered page)
         self._pages: dict[tuple[bool, int], tuple[float, bytes]] = {}
         #: the study definition's participants and labels as arrays (app.services.crowd_quality)
         self.crowd = CrowdQuality(rs)
-        #: include_debug -> ((crowd version, include_debug), crowd rows, report)
-        self._reports: dict[bool, tuple[tuple, np.ndarray, QualityReport]] = {}
+        #: include_debug -> (crowd version, time.monotonic() computed, crowd rows, report)
+        self._reports: dict[bool, tuple[int, float, np.ndarray, QualityReport]] = {}
         #: (crowd version, include_debug, flag, page, agreement's time and currency) -> study_overview
         self._overviews: dict[tuple, dict] = {}
         #: include_debug -> (key, Agreement, epoch s computed)
@@ -154,7 +162,8 @@ class DashboardFigures:
         include_debug = include_debug and bool(self.crowd.debug_[: self.crowd.n_rows].any())
         rows, report = self._report(include_debug)
         agreement = self._agreement(rows, report, include_debug)
-        key = (self.crowd.version, include_debug, flag, page, agreement["computed_at"], agreement["current"])
+        version, computed_at = self._reports[include_debug][:2]
+        key = (version, computed_at, include_debug, flag, page, agreement["computed_at"], agreement["current"])
         if self._overviews.get(key) is None:
             if len(self._overviews) >= 16:
                 self._overviews.clear()
@@ -162,14 +171,18 @@ class DashboardFigures:
         return self._overviews[key]
 
     def _report(self, include_debug: bool) -> tuple[np.ndarray, QualityReport]:
-        """The crowd's rows and flags, recomputed only when the crowd changed."""
-        key = (self.crowd.version, include_debug)
+        """The crowd's rows and flags, recomputed when the crowd changed: on every change up to
+        EXACT_QUALITY_ROWS participants, else at most every QUALITY_REFRESH_S (at 100,000 participants
+        one computation is a quarter of a second of CPU, in the process that serves the labels)."""
         cached = self._reports.get(include_debug)
-        if cached is None or cached[0] != key:
+        if cached is not None and cached[0] != self.crowd.version and self.crowd.n_rows > EXACT_QUALITY_ROWS \
+                and time.monotonic() - cached[1] < QUALITY_REFRESH_S:
+            return cached[2], cached[3]
+        if cached is None or cached[0] != self.crowd.version:
             rows = self.crowd.crowd(include_debug)
-            cached = (key, rows, self.crowd.report(rows))
+            cached = (self.crowd.version, time.monotonic(), rows, self.crowd.report(rows))
             self._reports[include_debug] = cached
-        return cached[1], cached[2]
+        return cached[2], cached[3]
 
     def _agreement(self, rows, report: QualityReport, include_debug: bool) -> dict:
         """{"agreement": Agreement or None, "computed_at": epoch s or None, "current": bool} of the
@@ -243,8 +256,11 @@ class DashboardFigures:
         self._last_event_id = max(self._last_event_id, expected - 1)
         stale = time.time() - GAP_SECONDS
         self._gaps = {i: t for i, t in self._gaps.items() if t > stale}  # rolled back: they never come
-        if changed:
+        # saved at most every SAVE_EVERY_S: each save waits for the SQLite write lock behind the
+        # participants' label writes, and a restart replays whatever events came after the last one
+        if changed and time.monotonic() - self._saved_at >= SAVE_EVERY_S:
             self._save(db)
+            self._saved_at = time.monotonic()
 
     def _load(self, db) -> bool:
         """The tallies and mark a server saved (or migration 0003 counted); False if there are none."""

@@ -285,3 +285,18 @@ def test_the_agreement_of_a_large_crowd_is_computed_in_the_background_and_shows_
     label_each(client, start_participant(client, **mturk_ids("AG9", "A9")), careful)
     html = " ".join(client.get("/admin?refresh=0", headers=admin_headers()).text.split())
     assert "labels have changed since, and it is being recomputed" in html and "Krippendorff's α (nominal" in html
+
+
+def test_a_large_crowds_flags_are_recomputed_at_most_every_quality_refresh_s(client, app, monkeypatch):
+    monkeypatch.setattr("app.services.dashboard.EXACT_QUALITY_ROWS", 0)
+    monkeypatch.setattr("app.services.dashboard.QUALITY_REFRESH_S", 3600.0)
+    now = datetime.now(timezone.utc)
+    label_each(client, start_participant(client, **mturk_ids("QR1", "A1")), careful)
+    with app.state.sessionmaker() as db:
+        dashboard = app.state.dashboard
+        dashboard._reports.clear()
+        assert dashboard.figures(db, include_debug=False, abandon_minutes=30, now=now)["overview"]["excluded"] == 0
+        label_all(client, start_participant(client, **mturk_ids("QR2", "A2")), "good")  # straightlines: excluded
+        assert dashboard.figures(db, include_debug=False, abandon_minutes=30, now=now)["overview"]["excluded"] == 0
+        monkeypatch.setattr("app.services.dashboard.QUALITY_REFRESH_S", 0.0)
+        assert dashboard.figures(db, include_debug=False, abandon_minutes=30, now=now)["overview"]["excluded"] == 1
