@@ -226,19 +226,22 @@ class DashboardFigures:
             self._save(db)
             return
         e, prev = LabelEvent, aliased(LabelEvent)
-        new = e.id > self._last_event_id
         query = (
             select(e.id, e.clip, e.step, e.label, prev.label, _DEBUG, Participant.study_id, Participant.study_digest,
                    e.participant_id, e.response_ms, e.revision)
             .join(Participant, Participant.id == e.participant_id)
             .outerjoin(prev, (prev.participant_id == e.participant_id) & (prev.clip == e.clip)
                        & (prev.step == e.step) & (prev.revision == e.revision - 1))
-            .where(new | e.id.in_(list(self._gaps)) if self._gaps else new)
             .order_by(e.id)
         )
+        # two statements, not one with "id > last OR id IN gaps": SQLite answers that OR by
+        # scanning every label event (1.5 M at 100,000 sessions); each alone is an id lookup
+        events = db.execute(query.where(e.id > self._last_event_id)).all()
+        if self._gaps:
+            events = sorted(db.execute(query.where(e.id.in_(list(self._gaps)))).all() + events, key=lambda r: r[0])
         expected = self._last_event_id + 1
         # every study's events are read, so that another study's ids are not taken for gaps
-        for event_id, clip, step, label, previous, debug, study_id, digest, participant, ms, revision in db.execute(query):
+        for event_id, clip, step, label, previous, debug, study_id, digest, participant, ms, revision in events:
             if event_id in self._gaps:
                 del self._gaps[event_id]
             elif event_id >= expected:

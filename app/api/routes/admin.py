@@ -25,6 +25,7 @@ templates.env.filters["human_duration"] = human_duration
 REFRESH_SECONDS = 60
 
 router = APIRouter(prefix="/admin", tags=["admin"])
+templates.env.get_template("admin/dashboard.html")  # compiled here, once, not in the first request (0.2 s)
 
 
 @router.get("/login", response_class=HTMLResponse, include_in_schema=False)
