@@ -197,6 +197,7 @@ class TeachLearner:
         task, agent = plan.task, plan.agent
         self._rng = agent_stream(self.seed, 0, agent)
         S, A = task.n_states, task.n_actions
+        self._goal = task.state_index(task.goal_cell)
         self.Q_ = np.zeros((S, A))
         self.delta_ = np.zeros((S, A))  # Δ_{s,a} = #good - #bad
         self.tau_ = agent.tau
@@ -280,14 +281,18 @@ class TeachLearner:
             log_w = policy_shaping_log_weights(self.Q_[s], self.tau_, self._filtered(s), self._logit_c)
         self._a = int(sample_from_log_weights(log_w, self._u[1 + 2 * self._t]))
 
-    def _step(self, delta: int) -> tuple[FeedbackRecord, bool]:
+    def _step(self, delta: int, record: bool = True) -> tuple[FeedbackRecord | None, bool]:
+        """One step with the answer ``delta``; ``record=False`` (an unsupervised step, whose record
+        nobody keeps) skips CLEAR's decision and value, which change nothing the learner holds."""
         task, agent = self.plan.task, self.plan.agent
         s, a, t = self._s, self._a, self._t
         s_next = int(task.next_state[s, a])
         r = float(task.reward[s_next])
         self.delta_[s, a] += delta
         decision, value = None, None
-        if agent.kind == "ps":
+        if not record:
+            pass
+        elif agent.kind == "ps":
             value = float(self.delta_[s, a])
         elif agent.kind == "clear":
             value = float(self._filtered(s)[a])
@@ -295,19 +300,18 @@ class TeachLearner:
                 decision = DECISIONS[int(clear_filter(float(delta), self._probs[s, a])[0])].lower()
             else:
                 decision = "keep" if agent.clear.before_training == "keep" and delta else "discard"
-        goal = task.state_index(task.goal_cell)
-        terminal = task.end_at_goal and s_next == goal
+        terminal = task.end_at_goal and s_next == self._goal
         target = r if terminal else r + agent.gamma * self.Q_[s_next].max()
         self.Q_[s, a] = self.Q_[s, a] + agent.alpha * (target - self.Q_[s, a])
         self._return += r
         self._traj.append((s, a))
-        record = FeedbackRecord(self.episode_, t, s, a, int(delta), decision, value, r, s_next)
+        out = FeedbackRecord(self.episode_, t, s, a, int(delta), decision, value, r, s_next) if record else None
         self._s = s_next
         self._t += 1
         ended = terminal or self._t == task.n_steps
         if not ended:
             self._choose()
-        return record, ended
+        return out, ended
 
     def _end_episode(self) -> EpisodeRecord:
         agent, e, E = self.plan.agent, self.episode_, self.plan.episodes
@@ -340,7 +344,7 @@ class TeachLearner:
         while not self.done_ and not self.plan.is_taught(self.episode_):
             ended = False
             while not ended:
-                _, ended = self._step(0)
+                _, ended = self._step(0, record=False)
             finished.append(self._end_episode())
         return finished
 

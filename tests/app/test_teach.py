@@ -8,16 +8,20 @@ import json
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
 from sqlalchemy import func, select
 
 from app.cli import main
-from app.api.schemas import TeachStateOut
+from app.api.schemas import TeachAnswerIn, TeachStateOut
 from app.main import create_app
 from app.rendering.atlas import write_placeholder_atlas
 from app.study_media import write_placeholder_media
 from app.models import TeachEpisode, TeachFeedback, TeachSession
 from pipeline.study import load_study
 from pipeline.teach import DELTA_OF_ANSWER, plan_from_dict, replay_answers
+from tests.app.test_strict_input import JSON_VALUES, accepted, accepted_from_json
 from tests.app.utils.participants import start_participant
 
 TEACH_TOML = "pipeline/studies/paper-teach.toml"
@@ -239,24 +243,30 @@ def test_the_teach_migration_creates_what_the_models_declare(tmp_path):
 
 
 def test_an_answer_that_cannot_be_committed_is_not_acknowledged(make_teach_app, monkeypatch, db):
-    from sqlalchemy.exc import OperationalError
+    """A full disk while the answer's rows are written (group-commit writer on SQLite, the ORM on
+    PostgreSQL): a 503 with Retry-After, nothing stored, the learner rebuilt from what was committed."""
+    import sqlite3
 
     import app.services.teach as service
+    from app.core.faults import RETRY_AFTER_S
 
     with TestClient(make_teach_app(), raise_server_exceptions=False) as client:
         session, state = begin(client)
         state = answer(client, session, state, "good")
-        real = service._write_outcome
+        real = service.outcome_rows
 
         def full_disk(*args, **kwargs):
-            raise OperationalError("INSERT", {}, Exception("database or disk is full"))
+            fault = sqlite3.OperationalError("database or disk is full")
+            fault.sqlite_errorcode = 13  # SQLITE_FULL
+            raise fault
 
-        monkeypatch.setattr(service, "_write_outcome", full_disk)
+        monkeypatch.setattr(service, "outcome_rows", full_disk)
         move = state["current"]
         r = client.post("/api/teach/answer", headers=session["headers"],
                         json={"episode": move["episode"], "step": move["step"], "answer": "bad", "response_ms": 9})
-        assert r.status_code >= 500  # not acknowledged
-        monkeypatch.setattr(service, "_write_outcome", real)
+        assert r.status_code == 503 and r.headers["retry-after"] == str(RETRY_AFTER_S), r.text
+        assert "nothing was saved" in r.json()["detail"]
+        monkeypatch.setattr(service, "outcome_rows", real)
         assert count(db, TeachFeedback) == 1
         # the learner in memory had moved on; it is rebuilt from what was committed
         assert client.get("/api/teach/session", headers=session["headers"]).json() == state
@@ -291,3 +301,102 @@ def test_a_labelling_dashboard_has_no_teach_panel(client):
 
     page = client.get("/admin", headers=admin_headers())
     assert page.status_code == 200 and "Teach mode" not in page.text
+
+
+# ---------------------------------------------------------------- the SQLite fast path: same schema, group commit
+
+TEACH_FIELDS = {"episode": st.integers(-2, 3) | st.sampled_from([1_000_000, 1_000_001, 1.0, "1", True]) | JSON_VALUES,
+                "step": st.integers(-2, 3) | st.sampled_from([1_000, 1_001, 0.0, "0", False]) | JSON_VALUES,
+                "answer": st.sampled_from(["good", "bad", "none", "Good", "", "maybe"]) | JSON_VALUES,
+                "response_ms": st.integers(-5, 2 * 86_400_000) | st.sampled_from([800.0, "800"]) | JSON_VALUES}
+TEACH_BODIES = st.fixed_dictionaries(TEACH_FIELDS, optional={"extra": JSON_VALUES}) | JSON_VALUES
+
+
+@hypothesis_settings(max_examples=1500, deadline=None, derandomize=True, database=None)
+@given(TEACH_BODIES)
+def test_teach_fast_path_validation_accepts_exactly_what_fastapi_accepts(data):
+    raw = json.dumps(data).encode()
+    assert accepted_from_json(TeachAnswerIn, raw) == accepted(TeachAnswerIn, json.loads(raw))
+
+
+@hypothesis_settings(max_examples=40, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(body=TEACH_BODIES)
+def test_an_answer_is_saved_or_refused_as_the_model_says_on_both_databases(teach_client, db, body):
+    """Through the whole app (the fast path on SQLite, FastAPI on PostgreSQL): a body the model
+    accepts for the current step is saved (200), one for another step is a 409, any other is a 422,
+    each with a one-line detail and nothing written; never a 5xx."""
+    session = start_participant(teach_client, platform="debug")
+    assert teach_client.post("/api/teach/session", headers=session["headers"]).status_code == 200
+    db.rollback()
+    before = count(db, TeachFeedback)
+    r = teach_client.post("/api/teach/answer", content=json.dumps(body).encode(),
+                          headers={**session["headers"], "content-type": "application/json"})
+    db.rollback()
+    if accepted(TeachAnswerIn, body) and (body["episode"], body["step"]) == (1, 0):
+        assert r.status_code == 200 and r.json()["answered"] == 1, r.text
+        assert count(db, TeachFeedback) == before + 1
+        return
+    expected = 409 if accepted(TeachAnswerIn, body) else 422
+    assert r.status_code == expected and isinstance(r.json()["detail"], str), r.text
+    assert count(db, TeachFeedback) == before
+
+
+#: the group-commit writer is SQLite's; PostgreSQL answers through the ORM, which the tests above cover
+ON_SQLITE = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+
+
+@ON_SQLITE
+def test_on_sqlite_an_answer_never_takes_the_orm_path(make_teach_app, monkeypatch):
+    """The fast path and, for a body it hands on (another content type), the endpoint both save
+    through the group-commit writer on a SQLite file."""
+    import app.services.teach as service
+
+    def orm_answer(*args, **kwargs):
+        raise AssertionError("the ORM answer path ran on SQLite")
+
+    monkeypatch.setattr(service, "answer", orm_answer)
+    with TestClient(make_teach_app()) as client:
+        session, state = begin(client)
+        state = answer(client, session, state, "good")
+        move = state["current"]
+        r = client.post("/api/teach/answer", headers={**session["headers"], "content-type": "application/json; x=1"},
+                        content=json.dumps({"episode": move["episode"], "step": move["step"], "answer": "bad",
+                                            "response_ms": 3}))
+        assert r.status_code == 200 and r.json()["answered"] == 2, r.text
+
+
+@ON_SQLITE
+def test_queued_answers_are_acknowledged_only_after_their_group_commits(make_teach_app, db):
+    """While another writer of the process holds the SQLite writer lock, answers queue for the
+    writer thread; none is acknowledged or stored until the lock is free, then one group
+    commits them all and every learner goes on from its own answer."""
+    import threading
+    import time
+
+    from app.core.db import write_lock
+
+    with TestClient(make_teach_app()) as client:
+        people = [begin(client, platform="link", pid=f"Q{i}", session_id=f"S{i}") for i in range(3)]
+        replies: dict[int, object] = {}
+
+        def send(i: int) -> None:
+            session, state = people[i]
+            move = state["current"]
+            replies[i] = client.post("/api/teach/answer", headers=session["headers"],
+                                     json={"episode": 1, "step": move["step"], "answer": "good", "response_ms": 1})
+
+        lock = write_lock(client.app.state.engine)
+        with lock:
+            threads = [threading.Thread(target=send, args=(i,)) for i in range(3)]
+            for t in threads:
+                t.start()
+            time.sleep(0.5)
+            assert not replies and count(db, TeachFeedback) == 0  # queued, nothing acknowledged
+            db.rollback()
+        for t in threads:
+            t.join(timeout=30)
+        assert sorted(replies) == [0, 1, 2] and all(r.status_code == 200 for r in replies.values())
+        assert count(db, TeachFeedback) == 3
+        for i, (session, _) in enumerate(people):
+            assert client.get("/api/teach/session", headers=session["headers"]).json() == replies[i].json()
