@@ -23,6 +23,10 @@ keeps); and the server's RSS growth over the run divided by N.
     .venv/bin/python bench/teach.py                       # 200 sessions, think 1 s
     .venv/bin/python bench/teach.py --concurrency 50 --think 0.5
     .venv/bin/python bench/teach.py --curves              # the figures behind the defaults (docs/teach)
+    .venv/bin/python bench/teach.py --in-process          # the app's own CPU per answer, without HTTP
+
+``--in-process`` drives the ASGI app directly (no sockets, no uvicorn): 40 sessions answer every
+move in turn; it prints the process's CPU per answer, and with ``--profile`` cProfile's top entries.
 """
 
 from __future__ import annotations
@@ -129,6 +133,86 @@ def memory_per_session(n: int) -> float:
     return grown / n
 
 
+def in_process(sessions: int, profile: bool) -> None:
+    """CPU per answer of the app itself: the ASGI app called directly, every middleware included."""
+    import cProfile
+    import json
+    import pstats
+
+    from fastapi.testclient import TestClient
+
+    from app.core.config import load_settings
+    from app.main import create_app
+
+    with tempfile.TemporaryDirectory(prefix="bench-teach-") as tmp:
+        tmp = Path(tmp)
+        study = load_study(TEACH_TOML)
+        media = write_placeholder_media(study, tmp / "media")
+        atlas = write_placeholder_atlas(study, tmp / "media")
+        settings = load_settings(DATA_DIR=tmp, MEDIA_DIR=tmp / "media", DATABASE_URL=f"sqlite:///{tmp / 'db.sqlite'}",
+                                 ADMIN_TOKEN="bench-admin-token-0123456789", PSEUDONYM_SECRET="bench-pseudonym-secret",
+                                 ENVIRONMENT="development", ONE_SESSION_PER_WORKER=None,
+                                 SESSION_BURST_PER_CLIENT=100_000)
+        app = create_app(settings, study=study, media=media, atlas=atlas)
+        with TestClient(app) as client:
+            states = {}
+            for i in range(sessions):
+                token = client.post("/api/sessions", json={"platform": "synthetic", "consent": True,
+                                                           "worker_id": f"W{i}", "session_id": f"S{i}"}).json()["token"]
+                states[token] = client.post("/api/teach/session", headers={"X-Session-Token": token}).json()
+
+            async def post(token: str, body: dict) -> tuple[int, dict]:
+                raw, reply, given = json.dumps(body).encode(), {}, []
+                scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+                         "scheme": "http", "path": "/api/teach/answer", "raw_path": b"/api/teach/answer",
+                         "query_string": b"", "root_path": "", "client": ("127.0.0.1", 5000),
+                         "server": ("testserver", 80),
+                         "headers": [(b"host", b"testserver"), (b"content-type", b"application/json"),
+                                     (b"x-session-token", token.encode()), (b"content-length", str(len(raw)).encode())]}
+
+                async def receive():
+                    if not given:
+                        given.append(1)
+                        return {"type": "http.request", "body": raw, "more_body": False}
+                    await asyncio.Event().wait()  # the client never disconnects
+
+                async def send(message):
+                    if message["type"] == "http.response.start":
+                        reply["status"] = message["status"]
+                    else:
+                        reply["body"] = reply.get("body", b"") + message.get("body", b"")
+
+                await app(scope, receive, send)
+                return reply["status"], json.loads(reply["body"])
+
+            profiler = cProfile.Profile() if profile else None
+
+            async def answer_all() -> tuple[int, float]:
+                n, cpu0 = 0, time.process_time()
+                if profiler:
+                    profiler.enable()
+                while any(not s["done"] for s in states.values()):
+                    for token, state in states.items():
+                        if state["done"]:
+                            continue
+                        move = state["current"]
+                        status, states[token] = await post(token, {"episode": move["episode"], "step": move["step"],
+                                                                   "answer": "good", "response_ms": 5})
+                        if status != 200:
+                            raise RuntimeError(f"answer got {status}: {states[token]}")
+                        n += 1
+                if profiler:
+                    profiler.disable()
+                return n, time.process_time() - cpu0
+
+            n, cpu = client.portal.call(answer_all)
+        app.state.engine.dispose()
+    print(f"in-process: {sessions} sessions, {n} answers: {1000 * cpu / n:.3f} ms of CPU per answer"
+          + (" (profiled: slower)" if profile else ""))
+    if profiler:
+        pstats.Stats(profiler).sort_stats("tottime").print_stats(25)
+
+
 def default_curves(sessions: int = 40, accuracy: float = 0.7) -> None:
     """Mean return per taught episode of the paper's teach task for a few schedules, each learner
     taught by a teacher whose answers agree with the true-goal oracle with probability ``accuracy``."""
@@ -162,8 +246,14 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-memory", action="store_true", help="skip the in-process memory measurement")
     parser.add_argument("--curves", action="store_true", help="only print the learning curves behind the defaults")
+    parser.add_argument("--in-process", action="store_true", help="only the app's CPU per answer, without HTTP")
+    parser.add_argument("--profile", action="store_true", help="with --in-process: cProfile's top entries")
     args = parser.parse_args()
     wall0 = time.perf_counter()
+    if args.in_process:
+        in_process(40, args.profile)
+        print(f"  whole command: {time.perf_counter() - wall0:.1f} s wall")
+        return 0
     if args.curves:
         default_curves()
         print(f"  whole command: {time.perf_counter() - wall0:.1f} s wall")
