@@ -3,19 +3,15 @@
 //
 // Every answer is PUT to the server at once and the page moves on only after the
 // server acknowledged it (the 200 is sent after the commit); network failures are
-// retried with backoff, so no answer is lost.
-//
-// The session token is the participant's proof that the session is theirs (platform
-// IDs are public): the page keeps it in localStorage, per study and person, so a
-// reload resumes at the first unlabelled action, and a new assignment of the same
-// worker in this browser carries the session over (POST /api/sessions with the token).
+// retried with backoff, so no answer is lost. The session, its token, consent, resume,
+// retries and the hand-off to the platform are study-session.js's (shared with the
+// teach page); a reload resumes at the first unlabelled action.
 "use strict";
 
 (() => {
   const config = JSON.parse(document.getElementById("study-config").textContent);
   const study = config.study;
   const clipsByIndex = new Map(study.clips.map((c) => [c.index, c]));
-  const person = config.ids.worker_id || config.ids.prolific_pid || config.ids.pid || "";
 
   const $ = (id) => document.getElementById(id);
   const video = $("clip-video");
@@ -32,55 +28,11 @@
     segmentMs: (1000 * segmentSeconds.reduce((a, b) => a + b, 0)) / Math.max(1, segmentSeconds.length),
   });
 
-  // {token, ids} of this person's session in this browser. localStorage survives a closed
-  // tab; where it is blocked (some third-party iframes), sessionStorage still covers reloads.
-  const tokenStore = (() => {
-    const storageKey = `clear-study:${study.id}:${config.platform}:${person}`;
-    const stores = [];
-    for (const name of ["localStorage", "sessionStorage"]) {
-      try {
-        const store = window[name];
-        store.getItem(storageKey);
-        stores.push(store);
-      } catch (_) {
-        // this storage is unavailable here
-      }
-    }
-    return {
-      read() {
-        for (const store of stores) {
-          try {
-            const saved = JSON.parse(store.getItem(storageKey));
-            if (saved && typeof saved.token === "string") return saved;
-          } catch (_) {
-            // unreadable: as if nothing were saved
-          }
-        }
-        return null;
-      },
-      save(token) {
-        const value = JSON.stringify({ token, ids: config.ids });
-        for (const store of stores) {
-          try {
-            store.setItem(storageKey, value);
-          } catch (_) {
-            // full or blocked: the other storage may still hold it
-          }
-        }
-      },
-      clear() {
-        for (const store of stores) store.removeItem(storageKey);
-      },
-    };
-  })();
-  const sameIds = (a, b) => JSON.stringify(Object.entries(a).sort()) === JSON.stringify(Object.entries(b).sort());
-  const saved = tokenStore.read();
+  const session = window.StudySession.create(config, study.id);
+  const { api, withRetry, show, fail } = session;
+  const { ApiError, retryable, sleep } = window.StudySession;
 
   const state = {
-    // the token of this very link (a reload), used for every request
-    token: saved && sameIds(saved.ids, config.ids) ? saved.token : null,
-    // the token of this person's earlier session here (another assignment): offered once, on consent
-    priorToken: saved ? saved.token : null,
     order: [],
     labels: new Map(), // "clip:step" -> label
     current: null, // {clip, step}
@@ -96,86 +48,7 @@
   const PLAYBACK_DEADLINE_MS = 15000;
 
   // ------------------------------------------------------------------ helpers
-  const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
   const key = (clip, step) => `${clip}:${step}`;
-
-  class ApiError extends Error {
-    constructor(status, detail, retryAfterS = null) {
-      super(detail);
-      this.status = status;
-      this.retryAfterS = retryAfterS; // the server's Retry-After (503 while it cannot write, 429)
-    }
-  }
-
-  // Retry-After in seconds (the delay form; an HTTP date or garbage gives null), kept to 1-60 s.
-  const retryAfterOf = (response) => {
-    const seconds = Number.parseInt(response.headers.get("Retry-After") || "", 10);
-    return Number.isFinite(seconds) ? Math.min(60, Math.max(1, seconds)) : null;
-  };
-
-  async function api(method, path, body) {
-    const headers = { Accept: "application/json" };
-    if (body !== undefined) headers["Content-Type"] = "application/json";
-    if (state.token) headers["X-Session-Token"] = state.token;
-    const response = await fetch(path, {
-      method,
-      headers,
-      body: body === undefined ? undefined : JSON.stringify(body),
-      cache: "no-store",
-      credentials: "same-origin",
-    });
-    let data = null;
-    try {
-      data = await response.json();
-    } catch (_) {
-      data = null;
-    }
-    if (!response.ok) {
-      const detail = data && typeof data.detail === "string" ? data.detail : `HTTP ${response.status}`;
-      throw new ApiError(response.status, detail, retryAfterOf(response));
-    }
-    return { status: response.status, data };
-  }
-
-  // Network errors, 5xx, 408 and 429 are worth retrying; other 4xx are final answers.
-  const retryable = (error) => !(error instanceof ApiError) || error.status >= 500 || [408, 429].includes(error.status);
-
-  // Retries until the call succeeds or fails for good, telling the participant what is going on:
-  // a 503 (the server cannot write just now) or 429 waits as long as its Retry-After says.
-  async function withRetry(what, call) {
-    for (let attempt = 0; ; attempt += 1) {
-      try {
-        const result = await call();
-        if (attempt > 0) saveStatus.textContent = "";
-        return result;
-      } catch (error) {
-        if (!retryable(error)) throw error;
-        const serverBusy = error instanceof ApiError && error.retryAfterS !== null;
-        const wait = serverBusy ? error.retryAfterS * 1000 : Math.min(8000, 500 * 2 ** attempt);
-        const problem = serverBusy ? "The server cannot save right now" : "Connection problem";
-        saveStatus.textContent = `${problem} while ${what}; retrying in ${Math.ceil(wait / 1000)} s. ` +
-          "Your answers so far are saved; please keep this page open.";
-        await sleep(wait);
-      }
-    }
-  }
-
-  function show(step) {
-    for (const section of document.querySelectorAll("main > section")) {
-      section.hidden = section.id !== `step-${step}`;
-    }
-  }
-
-  function fail(message, title = "Something went wrong") {
-    $("error-title").textContent = title;
-    $("error-message").textContent = message;
-    show("error");
-    $("error-title").focus();
-  }
-
-  function sessionBody() {
-    return { platform: config.platform, consent: true, ...config.ids };
-  }
 
   function adopt(data) {
     state.order = data.clip_order;
@@ -183,43 +56,13 @@
   }
 
   // ------------------------------------------------------------------ flow
-  async function begin() {
-    if (state.token) {
-      try {
-        const { data } = await withRetry("loading your session", () => api("GET", "/api/session"));
-        adopt(data);
-        if (data.status === "screened_out") return screenedOut((await api("GET", "/api/comprehension")).data);
-        if (data.status !== "started") return finish();
-        if (data.labels.length > 0) return startLabelling();
-        return showInstructions();
-      } catch (error) {
-        if (!(error instanceof ApiError) || error.status !== 401) return fail(error.message);
-        state.token = null;
-        state.priorToken = null;
-        tokenStore.clear();
-      }
-    }
-    show("consent");
-    $("consent-button").focus();
-  }
-
-  async function consent() {
-    $("consent-button").disabled = true;
-    try {
-      // An earlier session's token proves this browser holds it: the server then resumes it here.
-      state.token = state.priorToken;
-      const { data } = await withRetry("starting", () => api("POST", "/api/sessions", sessionBody()));
-      state.token = data.token;
-      tokenStore.save(data.token);
-      adopt(data);
-      if (data.status === "screened_out") return screenedOut((await api("GET", "/api/comprehension")).data);
-      if (data.status !== "started") return finish();
-      showInstructions();
-    } catch (error) {
-      if (error instanceof ApiError && error.status === 409) return fail(error.message, "You have already taken part");
-      if (error instanceof ApiError && error.status === 403) return fail(error.message, "This is a preview");
-      fail(error.message);
-    }
+  // The session's progress, after a reload (`reloaded`) or the consent: where the page goes on.
+  async function goOn(data, reloaded) {
+    adopt(data);
+    if (data.status === "screened_out") return screenedOut((await api("GET", "/api/comprehension")).data);
+    if (data.status !== "started") return finish();
+    if (reloaded && data.labels.length > 0) return startLabelling();
+    return showInstructions();
   }
 
   function showInstructions() {
@@ -277,14 +120,14 @@
     // The participant reads the message first: the hand-off waits for the button (the code is
     // on the page too). Where the platform takes only a code, there is nothing to press.
     const submit = state.submit;
-    if (!["mturk", "prolific", "connect"].includes(submit.kind)) return handOff(submit, $("screened-out-next"));
+    if (!["mturk", "prolific", "connect"].includes(submit.kind)) return session.handOff(submit, $("screened-out-next"));
     const name = { mturk: "Mechanical Turk", prolific: "Prolific", connect: "CloudResearch Connect" }[submit.kind];
     const button = $("screened-out-continue");
     button.textContent = `Return to ${name}`;
     button.hidden = false;
     button.addEventListener("click", () => {
       button.disabled = true;
-      handOff(submit, $("screened-out-next"));
+      session.handOff(submit, $("screened-out-next"));
     }, { once: true });
   }
 
@@ -511,79 +354,18 @@
       if (error instanceof ApiError && error.status === 409) return startLabelling();
       return fail(error.message);
     }
-    $("completion-code").textContent = data.completion_code;
-    show("done");
-    $("done-title").focus();
-    await handOff(data.submit, $("done-next"));
-  }
-
-  // Hand the finished session to the participant's platform; ``next`` says what happens.
-  async function handOff(submit, next) {
-    if (submit.kind === "mturk") {
-      next.textContent = "Submitting your HIT to Mechanical Turk…";
-      await markSubmitted();
-      postToMturk(submit);
-    } else if (submit.kind === "prolific" || submit.kind === "connect") {
-      next.textContent = `Returning you to ${submit.kind === "prolific" ? "Prolific" : "CloudResearch Connect"}…`;
-      await markSubmitted();
-      window.location.assign(submit.redirect);
-    } else if (submit.kind === "code" && submit.platform === "connect") {
-      next.textContent = "Please enter this code on CloudResearch Connect to finish.";
-    } else {
-      next.textContent = "Please enter this code where you found the study.";
-      await markSubmitted(); // the code is shown: from now on the session is final
-    }
-  }
-
-  async function markSubmitted() {
-    // Best effort, a few tries: the labels are already committed, and the platform
-    // hand-off must not wait on this bookkeeping for long.
-    for (let attempt = 0; attempt < 3; attempt += 1) {
-      try {
-        await api("POST", "/api/submitted");
-        return;
-      } catch (error) {
-        if (!retryable(error)) return;
-        await sleep(500 * 2 ** attempt);
-      }
-    }
-  }
-
-  function postToMturk(submit) {
-    const form = document.createElement("form");
-    form.method = "POST";
-    form.action = submit.action;
-    for (const [name, value] of Object.entries(submit.fields)) {
-      const input = document.createElement("input");
-      input.type = "hidden";
-      input.name = name;
-      input.value = value;
-      form.append(input);
-    }
-    document.body.append(form);
-    form.submit();
+    await session.done(data);
   }
 
   // ------------------------------------------------------------------ wiring
-  $("consent-button").addEventListener("click", consent);
+  $("consent-button").addEventListener("click", () => session.consent((data) => goOn(data, false)));
   $("start-button").addEventListener("click", afterInstructions);
   if (study.comprehension) $("comprehension-form").addEventListener("submit", answerComprehension);
   for (const button of answerButtons) button.addEventListener("click", () => answer(button.dataset.label));
   replayButton.addEventListener("click", replay);
   window.StudyView.enlargeControl($("enlarge-button"), $("stage"));
 
-  const shortcuts = { g: "good", b: "bad", n: "not_sure" };
-  document.addEventListener("keydown", (event) => {
-    if (event.altKey || event.ctrlKey || event.metaKey || $("step-labelling").hidden) return;
-    const k = event.key.toLowerCase();
-    if (k in shortcuts) {
-      event.preventDefault();
-      answer(shortcuts[k]);
-    } else if (k === "r") {
-      event.preventDefault();
-      replay();
-    }
-  });
+  session.answerKeys("step-labelling", { g: "good", b: "bad", n: "not_sure" }, answer, replay);
 
-  begin();
+  session.resume((data) => goOn(data, true));
 })();

@@ -3,25 +3,29 @@
 // The server's learner chooses each move; the page plays that move's segment of the move
 // atlas and sends the answer. The next move is shown only after the server acknowledged
 // the answer (it replies after the commit, with the learner's next move). Network
-// failures and 5xx are retried with backoff, and a retried answer the server already has
-// is answered with the same state, so nothing is lost or counted twice. A 409 means the
-// page is behind the server (another tab, a lost reply): the page re-reads the state and
-// goes on from there. The session token lives in sessionStorage, so a reload resumes at
-// the same move of the same learner.
+// failures, 5xx (a 503 as long as its Retry-After says) are retried, and a retried answer
+// the server already has is answered with the same state, so nothing is lost or counted
+// twice. A 409 means the page is behind the server (another tab, a lost reply): the page
+// re-reads the state and goes on from there. The session, its token, consent, resume,
+// retries and the hand-off to the platform are study-session.js's, as on the labelling
+// page; a reload resumes at the same move of the same learner.
 "use strict";
 
 (() => {
   const config = JSON.parse(document.getElementById("study-config").textContent);
-  const storageKey = `clear-study:${config.study_id}:${config.platform}:${JSON.stringify(config.ids)}`;
   const $ = (id) => document.getElementById(id);
   const video = $("move-video");
   const preloadVideo = $("preload-video");
   const buttons = Array.from(document.querySelectorAll("button.answer"));
   const replayButton = $("replay-button");
   const status = $("save-status");
+  const session = window.StudySession.create(config, config.study_id);
+  const { show, fail } = session;
+  const { ApiError } = window.StudySession;
+  // persist(doing, method, path, body): the reply's data, retried until it is a final answer
+  const persist = session.fetchData;
 
   const page = {
-    token: sessionStorage.getItem(storageKey),
     state: null, // the server's TeachStateOut
     loadedFile: null,
     endedAt: null, // performance.now() when the current move's segment first finished
@@ -30,86 +34,13 @@
     run: 0, // bumps on every segment play, so stale callbacks do nothing
   };
 
-  class HttpError extends Error {
-    constructor(code, detail) {
-      super(detail);
-      this.code = code;
-    }
-  }
-
-  const pause = (ms) => new Promise((done) => setTimeout(done, ms));
-  const worthRetrying = (e) => !(e instanceof HttpError) || e.code >= 500 || e.code === 408 || e.code === 429;
-
-  async function call(method, path, body) {
-    const init = { method, cache: "no-store", credentials: "same-origin", headers: { Accept: "application/json" } };
-    if (page.token) init.headers["X-Session-Token"] = page.token;
-    if (body !== undefined) {
-      init.headers["Content-Type"] = "application/json";
-      init.body = JSON.stringify(body);
-    }
-    const reply = await fetch(path, init);
-    const data = await reply.json().catch(() => null);
-    if (reply.ok) return data;
-    throw new HttpError(reply.status, data && typeof data.detail === "string" ? data.detail : `HTTP ${reply.status}`);
-  }
-
-  // Retry what failed on the way (network, 5xx, 408, 429) with a growing pause; a 4xx is the answer.
-  async function persist(doing, request) {
-    for (let attempt = 0; ; attempt += 1) {
-      try {
-        return await request();
-      } catch (e) {
-        if (!worthRetrying(e)) throw e;
-        const ms = Math.min(8000, 500 * 2 ** attempt);
-        status.textContent = `Connection problem while ${doing}; trying again in ${Math.ceil(ms / 1000)} s. Nothing is lost.`;
-        await pause(ms);
-      }
-    }
-  }
-
-  function show(name) {
-    for (const section of document.querySelectorAll("main > section")) section.hidden = section.id !== `step-${name}`;
-  }
-
-  function fail(message, title = "Something went wrong") {
-    $("error-title").textContent = title;
-    $("error-message").textContent = message;
-    show("error");
-    $("error-title").focus();
-  }
-
   // ------------------------------------------------------------------ session
-  async function boot() {
-    if (page.token) {
-      try {
-        const session = await persist("loading your session", () => call("GET", "/api/session"));
-        if (session.status !== "started") return complete();
-        const state = await persist("loading the robot", () => call("POST", "/api/teach/session"));
-        return state.answered > 0 ? teach(state) : instructions();
-      } catch (e) {
-        if (!(e instanceof HttpError) || e.code !== 401) return fail(e.message);
-        page.token = null;
-        sessionStorage.removeItem(storageKey);
-      }
-    }
-    show("consent");
-    $("consent-button").focus();
-  }
-
-  async function agree() {
-    $("consent-button").disabled = true;
-    try {
-      const body = { platform: config.platform, consent: true, ...config.ids };
-      const session = await persist("starting", () => call("POST", "/api/sessions", body));
-      page.token = session.token;
-      sessionStorage.setItem(storageKey, session.token);
-      if (session.status !== "started") return complete();
-      instructions();
-    } catch (e) {
-      if (e instanceof HttpError && e.code === 409) return fail(e.message, "You have already taken part");
-      if (e instanceof HttpError && e.code === 403) return fail(e.message, "This is a preview");
-      fail(e.message);
-    }
+  // Where the page goes on from the session's progress: after a reload (`reloaded`) or the consent.
+  async function goOn(progress, reloaded) {
+    if (progress.status !== "started") return complete();
+    if (!reloaded) return instructions();
+    const state = await persist("loading the robot", "POST", "/api/teach/session");
+    return state.answered > 0 ? teach(state) : instructions();
   }
 
   function instructions() {
@@ -120,7 +51,7 @@
   async function start() {
     $("start-button").disabled = true;
     try {
-      teach(await persist("loading the robot", () => call("POST", "/api/teach/session")));
+      teach(await persist("loading the robot", "POST", "/api/teach/session"));
     } catch (e) {
       fail(e.message);
     }
@@ -230,17 +161,17 @@
     status.textContent = "Saving…";
     let state;
     try {
-      state = await persist("saving your answer", () => call("POST", "/api/teach/answer", body));
+      state = await persist("saving your answer", "POST", "/api/teach/answer", body);
     } catch (e) {
-      if (!(e instanceof HttpError) || e.code !== 409) {
+      if (!(e instanceof ApiError) || e.status !== 409) {
         page.busy = false;
         return fail(`Your answer could not be saved: ${e.message}`);
       }
-      state = await persist("loading the robot", () => call("GET", "/api/teach/session")).catch((err) => fail(err.message));
+      state = await persist("loading the robot", "GET", "/api/teach/session").catch((err) => fail(err.message));
       if (!state) return;
     }
     page.busy = false;
-    status.textContent = `Saved (${state.answered} answers).`;
+    status.textContent = `Saved (${state.answered} of ${state.taught_episodes * state.steps_per_episode}).`;
     page.state = state;
     if (state.returns.length > before.returns.length) return roundDone(state);
     if (state.done) return complete();
@@ -301,68 +232,23 @@
     video.pause();
     let result;
     try {
-      result = await persist("finishing", () => call("POST", "/api/teach/complete"));
+      result = await persist("finishing", "POST", "/api/teach/complete");
     } catch (e) {
-      if (e instanceof HttpError && e.code === 409) {
-        return teach(await persist("loading the robot", () => call("POST", "/api/teach/session")));
+      if (e instanceof ApiError && e.status === 409) {
+        return teach(await persist("loading the robot", "POST", "/api/teach/session"));
       }
       return fail(e.message);
     }
-    $("completion-code").textContent = result.completion_code;
-    show("done");
-    $("done-title").focus();
-    const submit = result.submit;
-    if (submit.kind === "mturk") {
-      $("done-next").textContent = "Submitting your HIT to Mechanical Turk…";
-      await noteSubmitted();
-      const form = document.createElement("form");
-      form.method = "POST";
-      form.action = submit.action;
-      for (const [name, value] of Object.entries(submit.fields)) {
-        form.append(Object.assign(document.createElement("input"), { type: "hidden", name, value }));
-      }
-      document.body.append(form);
-      form.submit();
-    } else if (submit.kind === "prolific") {
-      $("done-next").textContent = "Returning you to Prolific…";
-      await noteSubmitted();
-      window.location.assign(submit.redirect);
-    } else {
-      $("done-next").textContent = "Enter this code where you found the study.";
-    }
-  }
-
-  // Best effort: the answers are committed already; the hand-off to the platform must not wait long.
-  async function noteSubmitted() {
-    for (let attempt = 0; attempt < 3; attempt += 1) {
-      try {
-        return await call("POST", "/api/submitted");
-      } catch (e) {
-        if (!worthRetrying(e)) return null;
-        await pause(500 * 2 ** attempt);
-      }
-    }
-    return null;
+    await session.done(result);
   }
 
   // ------------------------------------------------------------------ wiring
-  $("consent-button").addEventListener("click", agree);
+  $("consent-button").addEventListener("click", () => session.consent((progress) => goOn(progress, false)));
   $("start-button").addEventListener("click", start);
   $("continue-button").addEventListener("click", continueTeaching);
   for (const b of buttons) b.addEventListener("click", () => answer(b.dataset.answer));
   replayButton.addEventListener("click", replay);
-  const keys = { g: "good", b: "bad", n: "none" };
-  document.addEventListener("keydown", (event) => {
-    if (event.altKey || event.ctrlKey || event.metaKey || $("step-teaching").hidden) return;
-    const k = event.key.toLowerCase();
-    if (k in keys) {
-      event.preventDefault();
-      answer(keys[k]);
-    } else if (k === "r") {
-      event.preventDefault();
-      replay();
-    }
-  });
+  session.answerKeys("step-teaching", { g: "good", b: "bad", n: "none" }, answer, replay);
 
-  boot();
+  session.resume((progress) => goOn(progress, true));
 })();

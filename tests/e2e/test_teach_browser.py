@@ -90,3 +90,43 @@ def test_teach_three_episodes_see_the_chart_and_resume_after_a_reload(server, tm
     episodes = rows(db_path, "SELECT episode, taught FROM teach_episodes ORDER BY episode")
     assert [e for e, _ in episodes] == list(range(1, 13)) and sum(t for _, t in episodes) == 3
     assert rows(db_path, "SELECT platform, status FROM participants") == [("link", "started")]
+
+
+def test_the_teach_page_waits_out_a_503_and_keeps_its_token_as_the_labelling_page_does(server, tmp_path):
+    """The labelling page's saving and resume rules (static/study-session.js) hold here too: a 503
+    is waited out for its Retry-After and the answer is then saved once; the session's token is
+    kept in localStorage per study and person, so the same link in this browser resumes."""
+    base, db_path = server
+    refused = []
+
+    def first_answer_unavailable(route):
+        if not refused:
+            refused.append(route.request.url)
+            return route.fulfill(status=503, headers={"Retry-After": "2", "Content-Type": "application/json"},
+                                 body='{"detail": "the database cannot write now; retry"}')
+        return route.continue_()
+
+    with sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"), executable_path="/usr/bin/chromium", headless=True,
+            args=CHROMIUM_ARGS, viewport={"width": 1280, "height": 720})
+        page = context.pages[0] if context.pages else context.new_page()
+        page.set_default_timeout(30_000)
+        page.route("**/api/teach/answer", first_answer_unavailable)
+        page.goto(f"{base}/study?pid=PANEL-503&SESSION_ID=S-503")
+        page.locator("#consent-button").click()
+        page.locator("#start-button").click()
+        expect(page.get_by_role("button", name="Good", exact=True)).to_be_enabled()
+        page.keyboard.press("g")
+        expect(page.locator("#save-status")).to_contain_text("The server cannot save right now")
+        expect(page.locator("#save-status")).to_contain_text("retrying in 2 s")
+        expect(page.locator("#save-status")).to_have_text("Saved (1 of 70).", timeout=15_000)
+        expect(page.locator("#progress")).to_have_text("Round 1 of 10 · move 2 of 7")
+        saved = page.evaluate("Object.entries(localStorage).filter(([k]) => k.startsWith('clear-study:'))")
+        (key, value), = saved
+        assert key.endswith(":link:PANEL-503") and '"token"' in value
+        page.goto(f"{base}/study?pid=PANEL-503&SESSION_ID=S-503")  # the same link again: resumed, no consent
+        expect(page.locator("#progress")).to_have_text("Round 1 of 10 · move 2 of 7")
+        context.close()
+    assert len(refused) == 1
+    assert rows(db_path, "SELECT episode, step, answer FROM teach_feedback") == [(1, 0, "good")]
