@@ -13,7 +13,7 @@ import pytest
 from playwright.sync_api import expect, sync_playwright
 
 from tests.e2e.teach_server import live_teach_server
-from tests.e2e.test_browser_hit import CHROMIUM_ARGS, assert_no_horizontal_scroll
+from tests.e2e.test_browser_hit import assert_no_horizontal_scroll, browser
 
 pytestmark = pytest.mark.browser
 
@@ -33,11 +33,7 @@ def test_teach_three_episodes_see_the_chart_and_resume_after_a_reload(server, tm
     base, db_path = server
     steps, keys = 7, "gbn"
     with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"), executable_path="/usr/bin/chromium", headless=True,
-            args=CHROMIUM_ARGS, viewport={"width": 1280, "height": 720})
-        page = context.pages[0] if context.pages else context.new_page()
-        page.set_default_timeout(30_000)
+        context, page = browser(p, tmp_path / "chromium-profile")
         page.goto(f"{base}/study?pid=PANEL-7&SESSION_ID=S-7")
         expect(page.locator("#consent-button")).to_be_focused()
         page.keyboard.press("Enter")
@@ -107,11 +103,7 @@ def test_the_teach_page_waits_out_a_503_and_keeps_its_token_as_the_labelling_pag
         return route.continue_()
 
     with sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"), executable_path="/usr/bin/chromium", headless=True,
-            args=CHROMIUM_ARGS, viewport={"width": 1280, "height": 720})
-        page = context.pages[0] if context.pages else context.new_page()
-        page.set_default_timeout(30_000)
+        context, page = browser(p, tmp_path / "chromium-profile")
         page.route("**/api/teach/answer", first_answer_unavailable)
         page.goto(f"{base}/study?pid=PANEL-503&SESSION_ID=S-503")
         page.locator("#consent-button").click()
