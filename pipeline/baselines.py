@@ -11,7 +11,9 @@ is scored against the same ground truth (:func:`pipeline.study.move_is_correct`)
 - ``dawid_skene`` and ``mace``: crowd-kit's ``DawidSkene`` and ``MACE`` fitted to the
   tidy table ``task, worker, label`` (task = labelled action ``clip.step``, worker =
   participant, label ``good``/``bad``; "not sure" is no answer). Accuracy as for the
-  majority, over the labelled actions the method answers.
+  majority, over the labelled actions the method answers. MACE is crowd-kit's class
+  with its E-step replaced by :func:`mace_e_step` (log space; see :func:`log_space_mace`
+  for the two crowd-kit 1.4.2 faults it works around).
 - ``clear``: the replay's accuracy of the kept or inverted feedback, over (classifier ×
   label) instances.
 
@@ -19,7 +21,8 @@ is scored against the same ground truth (:func:`pipeline.study.move_is_correct`)
 seeded): the population a study samples is its participants. CLEAR's also resamples
 the classifiers in each resample (independently), because its figure varies with both.
 The crowd-kit methods are refitted on every resample, so they take their own, smaller
-number of resamples.
+number of resamples; the refits run in parallel (``jobs``) on draws made up front from
+one seeded stream, so the figures do not depend on ``jobs``.
 
 :func:`corrections` splits CLEAR's decisions by whether the label was right: the
 figures that, unlike CLEAR's accuracy, depend on what participants answered.
@@ -27,10 +30,13 @@ figures that, unlike CLEAR's accuracy, depend on what participants answered.
 
 from __future__ import annotations
 
+import functools
+import os
 import warnings
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.special import logsumexp
 
 from pipeline.stats import bootstrap_weights, joint_bootstrap_sums, nan_quantiles, ratio
 
@@ -49,14 +55,20 @@ BASELINE_NAMES: dict[str, str] = {
 #: Resamples of the participant bootstrap for the crowd-kit methods (each refits the model).
 CROWD_RESAMPLES = 100
 
-#: crowd-kit MACE restarts. Its default is 10; one restart keeps a refit per bootstrap
-#: resample near DawidSkene's cost (0.4 s instead of 4 s for 120 labels).
+#: crowd-kit MACE restarts. Its default is 10, but crowd-kit 1.4.2 starts every restart
+#: from the same ``random_state`` (``MACE._initialize`` reseeds each time), so 10 restarts
+#: fit the same model 10 times; one gives the same answers at a tenth of the cost (tested).
 MACE_RESTARTS = 1
 
 CONFIDENCE = 0.95
 
 #: What a crowd-kit fit raises when its numerics break down on the data (reported, not raised).
 CROWD_KIT_FAILURES = (ValueError, ArithmeticError, IndexError, KeyError)
+
+
+def default_jobs() -> int:
+    """Worker processes for the crowd-kit refits when none are asked for: the cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def _interval(samples: np.ndarray) -> list[float | None]:
@@ -124,6 +136,79 @@ def majority_baseline(votes: np.ndarray, oracle: np.ndarray, weights: np.ndarray
     }
 
 
+def mace_e_step(spamming: np.ndarray, thetas: np.ndarray, tasks: np.ndarray, workers: np.ndarray,
+                labels: np.ndarray, n_tasks: int) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """MACE's E-step (Hovy et al. 2013) in log space, over integer-coded annotations.
+
+    ``spamming`` ``(W, 2)`` holds each worker's P(spamming), P(knowing); ``thetas``
+    ``(W, L)`` each worker's label distribution when spamming; ``tasks``, ``workers``,
+    ``labels`` ``(n,)`` code the annotations. Annotation i, given the true label l, has
+    probability ``f_i(l) = spamming[w, 0] * thetas[w, l_i] + spamming[w, 1] * [l_i == l]``,
+    and a task's joint is ``prod_i f_i(l) / L``: crowd-kit's own formulas, but the
+    product is a sum of logs, normalised per task with logsumexp, so it cannot underflow.
+
+    Returns the log marginal likelihood (sum over tasks, nats); the posterior of each
+    task's true label ``(T, L)`` (rows sum to 1); the expected spamming-label counts
+    ``(W, L)``; and the expected (spamming, knowing) counts ``(W, 2)``. The last two are
+    indexed by worker and label code, the order of ``spamming`` and ``thetas``.
+    """
+    n_workers, n_labels = thetas.shape
+    spam = spamming[workers, 0] * thetas[workers, labels]  # (n,)
+    know = spamming[workers, 1]
+    f = spam[:, None] + know[:, None] * (labels[:, None] == np.arange(n_labels))  # (n, L)
+    log_joint = np.stack([np.bincount(tasks, np.log(f[:, k]), n_tasks) for k in range(n_labels)], axis=1)
+    log_joint -= np.log(n_labels)
+    log_marginal = logsumexp(log_joint, axis=1)  # (T,)
+    posterior = np.exp(log_joint - log_marginal[:, None])
+    # P(annotation i was spam | data) = spam_i * sum_l posterior[t_i, l] / f_i(l)
+    spammed = spam * (posterior[tasks] / f).sum(axis=1)
+    knew = posterior[tasks, labels] * know / (spam + know)
+    strategy = np.bincount(workers * n_labels + labels, spammed, n_workers * n_labels).reshape(n_workers, n_labels)
+    knowing = np.stack([np.bincount(workers, spammed, n_workers), np.bincount(workers, knew, n_workers)], axis=1)
+    return float(log_marginal.sum()), posterior, strategy, knowing
+
+
+@functools.cache
+def log_space_mace() -> type:
+    """crowd-kit's ``MACE`` class with its E-step replaced by :func:`mace_e_step`.
+
+    Built on first use because importing crowd-kit takes a second or more. crowd-kit
+    1.4.2's ``MACE._e_step`` has two faults that this works around; its initialisation,
+    variational M-step, restarts and decoding are used as they are:
+
+    - **Underflow.** It multiplies every annotation's probability of a task in
+      probability space (``groupby("task").prod()``). With thousands of workers per task
+      the product underflows to 0, the posterior becomes 0/0 and the fit ends in NaN
+      ("Encountered all NA values"), whatever its parameters: no smoothing or prior keeps
+      a product of 10,000 factors below 1 away from 0. Here it is a sum of logs.
+    - **Misaligned counts.** Its expected spamming-label counts come from
+      ``groupby(["worker", "label"]).unstack()``, sorted by worker and label *name*,
+      while its ``thetas_`` rows and columns are in order of first appearance
+      (``pd.factorize``); the M-step pairs them by position. Unless the table lists
+      workers in sorted order and its first label is the alphabetically first, each
+      worker receives another worker's counts. Here counts are indexed by code.
+
+    On a table where neither fault bites (few workers per task, workers and labels first
+    seen in sorted order) the answers and probabilities equal crowd-kit's own (tested).
+    """
+    import pandas as pd
+    from crowdkit.aggregation import MACE
+
+    class LogSpaceMACE(MACE):
+        def _e_step(self, annotation, task_names, worker_names, label_names, tasks, workers, labels):
+            log_likelihood, posterior, strategy, knowing = mace_e_step(
+                self.spamming_, self.thetas_, np.asarray(tasks), np.asarray(workers), np.asarray(labels),
+                len(task_names))
+            # fit() only normalises the gold-label marginals per task, so the posterior serves as them
+            return (log_likelihood,
+                    pd.DataFrame(posterior, index=task_names, columns=label_names),
+                    pd.DataFrame(strategy, index=worker_names, columns=label_names),
+                    pd.DataFrame(knowing, index=worker_names,
+                                 columns=["knowing_expected_count_0", "knowing_expected_count_1"]))
+
+    return LogSpaceMACE
+
+
 def crowd_kit_answers(method: str, votes: np.ndarray, tasks: Sequence[str], workers: Sequence[str],
                       seed: int) -> np.ndarray:
     """``(A,)`` int: crowd-kit ``method``'s answer per labelled action (+1, -1, 0 = no answer).
@@ -132,7 +217,7 @@ def crowd_kit_answers(method: str, votes: np.ndarray, tasks: Sequence[str], work
     ``votes`` ``(P, A)``; ``tasks`` ``(A,)`` and ``workers`` ``(P,)`` name them.
     """
     import pandas as pd
-    from crowdkit.aggregation import MACE, DawidSkene
+    from crowdkit.aggregation import DawidSkene
 
     p, a = np.nonzero(votes)
     table = pd.DataFrame({
@@ -142,7 +227,10 @@ def crowd_kit_answers(method: str, votes: np.ndarray, tasks: Sequence[str], work
     })
     if table.empty:
         return np.zeros(votes.shape[1], dtype=np.int64)
-    model = DawidSkene(n_iter=100) if method == "dawid_skene" else MACE(n_restarts=MACE_RESTARTS, random_state=seed)
+    if method == "dawid_skene":
+        model = DawidSkene(n_iter=100)
+    else:
+        model = log_space_mace()(n_restarts=MACE_RESTARTS, random_state=seed)
     with warnings.catch_warnings(), np.errstate(all="ignore"):
         # crowd-kit's own numerics warnings; a fit that breaks down raises below instead
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -151,45 +239,64 @@ def crowd_kit_answers(method: str, votes: np.ndarray, tasks: Sequence[str], work
     return np.array([by_task.get(t, 0) for t in tasks], dtype=np.int64)
 
 
+def _resample_accuracy(method: str, votes: np.ndarray, oracle: np.ndarray, tasks: Sequence[str],
+                       workers: Sequence[str], drawn: np.ndarray, seed: int) -> float:
+    """The accuracy of ``method`` refitted on the participants ``drawn`` ``(P,)``; NaN if the fit breaks down.
+
+    A participant drawn twice is two workers.
+    """
+    names = [f"{workers[i]}#{k}" for k, i in enumerate(drawn)]
+    try:
+        return float(_answer_accuracy(crowd_kit_answers(method, votes[drawn], tasks, names, seed), oracle))
+    except CROWD_KIT_FAILURES:
+        return float("nan")  # counts as undefined in the interval
+
+
 def crowd_kit_baseline(method: str, votes: np.ndarray, oracle: np.ndarray, tasks: Sequence[str],
-                       workers: Sequence[str], seed: int, n_resamples: int) -> dict:
+                       workers: Sequence[str], seed: int, n_resamples: int, jobs: int = 1) -> dict:
     """A crowd-kit method's accuracy over labelled actions and its participant-bootstrap CI.
 
     Each resample draws participants with replacement and refits; a participant drawn
     twice is two workers. Resamples with the same multiset of label rows (participants
     who answered identically are interchangeable) are fitted once. ``n_resamples = 0``
-    fits once and gives no interval.
+    fits once and gives no interval. Every resample is drawn before any refit, from one
+    generator seeded by ``seed``, and the refits run in ``jobs`` processes: a refit is a
+    function of its draw and ``seed`` alone, so the result does not depend on ``jobs``.
     """
     try:
         answers = crowd_kit_answers(method, votes, tasks, workers, seed)
     except CROWD_KIT_FAILURES as e:
-        # e.g. MACE's variational updates underflow to NaN with thousands of workers
         return {"accuracy": None, "ci95": [None, None], "unit": "labelled actions", "answers": 0,
                 "unanswered": votes.shape[1], "resamples": n_resamples,
                 "error": f"crowd-kit could not fit this data: {type(e).__name__}: {' '.join(str(e).split())}"}
     rng = np.random.default_rng(seed)
+    draws = [rng.integers(0, votes.shape[0], size=votes.shape[0]) for _ in range(n_resamples)]
     _, pattern = np.unique(votes, axis=0, return_inverse=True)
     pattern = pattern.reshape(-1)
-    cache: dict[tuple[int, ...], float] = {}
-    samples = np.empty(n_resamples)
-    for b in range(n_resamples):
-        drawn = rng.integers(0, votes.shape[0], size=votes.shape[0])
-        key = tuple(sorted(pattern[drawn].tolist()))
-        if key not in cache:
-            names = [f"{workers[i]}#{k}" for k, i in enumerate(drawn)]
-            try:
-                cache[key] = float(_answer_accuracy(crowd_kit_answers(method, votes[drawn], tasks, names, seed), oracle))
-            except CROWD_KIT_FAILURES:
-                cache[key] = float("nan")  # counts as undefined in the interval
-        samples[b] = cache[key]
+    keys = [tuple(sorted(pattern[drawn].tolist())) for drawn in draws]
+    first = {}  # each distinct multiset -> the first resample that drew it (its representative)
+    for b, key in enumerate(keys):
+        first.setdefault(key, b)
+    fits = _parallel_map(
+        [(method, votes, oracle, tasks, workers, draws[b], seed) for b in first.values()], jobs)
+    by_key = dict(zip(first, fits))
     return {
         "accuracy": _none_if_nan(_answer_accuracy(answers, oracle)),
-        "ci95": _interval(samples),
+        "ci95": _interval(np.array([by_key[key] for key in keys], dtype=np.float64)),
         "unit": "labelled actions",
         "answers": int((answers != 0).sum()),
         "unanswered": int((answers == 0).sum()),
         "resamples": n_resamples,
     }
+
+
+def _parallel_map(arguments: list[tuple], jobs: int) -> list[float]:
+    """:func:`_resample_accuracy` of each argument tuple, in order, in ``jobs`` worker processes."""
+    if jobs <= 1 or len(arguments) <= 1:
+        return [_resample_accuracy(*a) for a in arguments]
+    from joblib import Parallel, delayed
+
+    return Parallel(n_jobs=min(jobs, len(arguments)), backend="loky")(delayed(_resample_accuracy)(*a) for a in arguments)
 
 
 def clear_baseline(passed: np.ndarray, correct: np.ndarray, seed: int, n_resamples: int) -> dict:
@@ -205,19 +312,21 @@ def clear_baseline(passed: np.ndarray, correct: np.ndarray, seed: int, n_resampl
 
 def baselines(votes: np.ndarray, oracle: np.ndarray, tasks: Sequence[str], workers: Sequence[str],
               clear_passed: np.ndarray, clear_correct: np.ndarray, seed: int, n_resamples: int,
-              crowd_resamples: int = CROWD_RESAMPLES) -> dict:
+              crowd_resamples: int = CROWD_RESAMPLES, jobs: int = 1) -> dict:
     """replay.json's ``baselines``: every method of :data:`BASELINES` with its accuracy and 95% CI.
 
     ``votes`` ``(P, A)`` from :func:`vote_table`; ``oracle`` ``(A,)`` bool, the ground
     truth of each labelled action; ``clear_passed`` / ``clear_correct`` ``(P, R)``
-    CLEAR's kept-or-inverted and correct instances per participant and classifier.
+    CLEAR's kept-or-inverted and correct instances per participant and classifier;
+    ``jobs`` worker processes refit the crowd-kit methods (the result does not depend on it).
     """
     oracle = np.asarray(oracle, dtype=bool)
     weights = bootstrap_weights(votes.shape[0], n_resamples, np.random.default_rng(seed))
     out = {
         "raw": raw_baseline(votes, oracle, weights),
         "majority": majority_baseline(votes, oracle, weights),
-        **{m: crowd_kit_baseline(m, votes, oracle, tasks, workers, seed, crowd_resamples) for m in ("dawid_skene", "mace")},
+        **{m: crowd_kit_baseline(m, votes, oracle, tasks, workers, seed, crowd_resamples, jobs)
+           for m in ("dawid_skene", "mace")},
         "clear": clear_baseline(clear_passed, clear_correct, seed, n_resamples),
     }
     for name, entry in out.items():

@@ -598,6 +598,7 @@ def replay_report(
     ground_truth: str = "manhattan",
     crowd_resamples: int = CROWD_RESAMPLES,
     prediction: str = "argmax",
+    jobs: int = 1,
 ) -> dict:
     """The content of replay.json without inputs/config/versions (added by the writer).
 
@@ -606,7 +607,8 @@ def replay_report(
     ``ground_truth`` (:data:`pipeline.study.GROUND_TRUTHS`); then the ``baselines``
     (:mod:`pipeline.baselines`, ``crowd_resamples`` bootstrap resamples for the
     crowd-kit methods) and CLEAR's ``corrections``. ``prediction`` is the
-    classifiers' CLEARConfig.prediction (draws seeded by ``seed``).
+    classifiers' CLEARConfig.prediction (draws seeded by ``seed``). ``jobs`` worker
+    processes refit the crowd-kit baselines; the report does not depend on it.
     """
     actions = study.labelled_actions(ground_truth)
     if labels.delta.size == 0:
@@ -639,6 +641,7 @@ def replay_report(
         seed,
         n_resamples,
         crowd_resamples,
+        jobs,
     )
     by_kind = counts["participant_kind"].after.reshape(len(labels.participants), len(LABEL_KINDS), -1, len(COUNT_FIELDS))
     kinds = np.bincount(label_kind(labels.delta, oracle), minlength=len(LABEL_KINDS))

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from app.services.replay import default_replay_dir, replay_to_directory, summary_line
-from pipeline.baselines import CROWD_RESAMPLES
+from pipeline.baselines import CROWD_RESAMPLES, default_jobs
 from pipeline.study import GROUND_TRUTHS
 
 HELP = "Replay collected labels through pretrained CLEAR classifiers: keep/invert/discard and accuracy before/after."
@@ -37,6 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--crowd-bootstrap", type=int, default=CROWD_RESAMPLES, metavar="N",
         help=f"participant-bootstrap resamples of the Dawid-Skene and MACE baselines, each a refit "
         f"(default {CROWD_RESAMPLES}; 0: no interval)",
+    )
+    parser.add_argument(
+        "--jobs", type=int, default=None, metavar="N",
+        help="worker processes for the crowd-kit refits (default: the cores this process may use, "
+        f"{default_jobs()} here); results do not depend on it",
     )
 
 
@@ -81,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         n_resamples=args.bootstrap,
         ground_truth=args.ground_truth,
         crowd_resamples=args.crowd_bootstrap,
+        jobs=default_jobs() if args.jobs is None else args.jobs,
     )
     print(summary_line(report) + f" -> {out}")
     return 0

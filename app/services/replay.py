@@ -43,13 +43,15 @@ def replay_to_directory(
     n_resamples: int = 2000,
     ground_truth: str = "manhattan",
     crowd_resamples: int | None = None,
+    jobs: int = 1,
 ) -> dict:
     """Load the classifiers, select the labels, replay them and write the outputs; returns replay.json's dict.
 
     ``inputs`` describes where ``rows`` came from (recorded in replay.json with their
     hash). ``ground_truth`` is one of :data:`pipeline.study.GROUND_TRUTHS`;
     ``crowd_resamples`` the participant-bootstrap resamples of the crowd-kit baselines
-    (None: :data:`pipeline.baselines.CROWD_RESAMPLES`). CLEAR's reading is the one the
+    (None: :data:`pipeline.baselines.CROWD_RESAMPLES`), refitted in ``jobs`` worker
+    processes (the outputs do not depend on it). CLEAR's reading is the one the
     classifiers were pretrained under, recorded in replay.json's ``config.clear``.
     """
     from pipeline.baselines import CROWD_RESAMPLES, MACE_RESTARTS
@@ -64,6 +66,8 @@ def replay_to_directory(
         raise ValueError(f"--bootstrap must be at least 100, got {n_resamples}")
     if crowd_resamples < 0:
         raise ValueError(f"--crowd-bootstrap must be 0 or more, got {crowd_resamples}")
+    if jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {jobs}")
     loaded = load_classifiers(classifiers_dir)
     labels = select_labels(
         rows,
@@ -77,7 +81,7 @@ def replay_to_directory(
     clear_reading = loaded.manifest["config"].get("clear") or {}
     report = replay_report(loaded.classifiers, labels, loaded.study, loaded.grid, loaded.features, seed, n_resamples,
                            ground_truth=ground_truth, crowd_resamples=crowd_resamples,
-                           prediction=clear_reading.get("prediction", "argmax"))
+                           prediction=clear_reading.get("prediction", "argmax"), jobs=jobs)
     inputs = {
         **inputs,
         "rows": len(rows),
@@ -92,6 +96,7 @@ def replay_to_directory(
         "bootstrap_resamples": n_resamples,
         "crowd_bootstrap_resamples": crowd_resamples,
         "mace_restarts": MACE_RESTARTS,
+        "mace_e_step": "log space (pipeline.baselines.mace_e_step)",
         "confidence": 0.95,
         "ground_truth": ground_truth,
         "clear": clear_reading,

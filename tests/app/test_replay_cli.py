@@ -60,9 +60,10 @@ def test_replay_writes_reports_that_add_up(classifiers_dir, labels_csv, tmp_path
     assert svg.tag == "{http://www.w3.org/2000/svg}svg" and len(svg.findall("{http://www.w3.org/2000/svg}rect")) == 36 + 3
 
 
-def test_same_inputs_give_identical_files(classifiers_dir, labels_csv, tmp_path):
-    for name in ("one", "two"):
-        argv = ["replay", "--classifiers", str(classifiers_dir), "--labels", str(labels_csv), "--out", str(tmp_path / name)]
+def test_same_inputs_give_identical_files_for_any_jobs(classifiers_dir, labels_csv, tmp_path):
+    for name, jobs in (("one", "1"), ("two", "2")):
+        argv = ["replay", "--classifiers", str(classifiers_dir), "--labels", str(labels_csv), "--out", str(tmp_path / name),
+                "--crowd-bootstrap", "20", "--jobs", jobs]
         assert main(argv) == 0
     for name in ("replay.json", "replay.md", "grid.svg", "grid.png", "actions.png"):
         assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
@@ -88,6 +89,7 @@ def test_ground_truth_baselines_and_corrections_are_in_the_outputs(classifiers_d
     report = json.loads((out / "replay.json").read_text())
     assert report["ground_truth"] == report["config"]["ground_truth"] == "chebyshev"
     assert report["config"]["crowd_bootstrap_resamples"] == 5 and report["config"]["clear"]["features"] == "onehot"
+    assert report["config"]["mace_e_step"] == "log space (pipeline.baselines.mace_e_step)"
     # A (toward the distractor) is right on 5 of 12 under chebyshev, B (all good) on 5
     assert report["baselines"]["raw"]["accuracy"] == pytest.approx(10 / 24)
     assert set(report["baselines"]) == {"raw", "majority", "dawid_skene", "mace", "clear"}
@@ -102,6 +104,7 @@ def test_bad_ground_truth_and_crowd_bootstrap(classifiers_dir, labels_csv, tmp_p
     base = ["replay", "--classifiers", str(classifiers_dir), "--labels", str(labels_csv), "--out", str(tmp_path / "o")]
     one_line_error(capsys, base + ["--ground-truth", "euclid"], "invalid choice: 'euclid'")
     one_line_error(capsys, base + ["--crowd-bootstrap", "-1"], "--crowd-bootstrap must be 0 or more")
+    one_line_error(capsys, base + ["--jobs", "0"], "--jobs must be at least 1")
 
 
 def test_nothing_outside_the_cli_imports_app_commands():

@@ -305,7 +305,11 @@ def test_baselines_and_corrections_on_a_tiny_label_set_by_hand():
 
 
 def test_crowd_kit_baselines_are_crowd_kits_answers_on_the_export_table():
-    """Dawid-Skene and MACE are crowd-kit's own fit_predict on the tidy task/worker/label table."""
+    """Dawid-Skene and MACE are crowd-kit's own fit_predict on the tidy task/worker/label table.
+
+    The first label is "bad" and the workers are named in sorted order, so crowd-kit's own
+    MACE pairs its counts correctly (pipeline.baselines.log_space_mace) and the two agree.
+    """
     import pandas as pd
     from crowdkit.aggregation import MACE, DawidSkene, MajorityVote
 
@@ -313,6 +317,7 @@ def test_crowd_kit_baselines_are_crowd_kits_answers_on_the_export_table():
 
     rng = np.random.default_rng(4)
     goods = rng.random((7, 12)) < 0.6
+    goods[0, 0] = False
     rows = [r for p, g in enumerate(goods) for r in export_rows(f"w{p}", g.tolist())]
     labels = select_labels(rows, STUDY)
     table = pd.DataFrame({"task": [f"{r['clip']}.{r['step']}" for r in rows], "worker": [r["participant"] for r in rows],
