@@ -1,6 +1,7 @@
 """Benchmark: replay 10,000 synthetic participants (120,000 labels) through 100 CLEAR classifiers.
 
-    .venv/bin/python bench/replay.py [--classifiers DIR] [--participants 10000] [--seed 0] [--crowd-bootstrap 0] [--paper-crowd-bootstrap 100]
+    .venv/bin/python bench/replay.py [--classifiers DIR] [--participants 10000] [--seed 0] [--crowd-bootstrap 0]
+        [--paper-crowd-bootstrap 100] [--jobs N]
 
 Without --classifiers it first pretrains 100 classifiers at the paper's budget
 (100 runs × 750 episodes, seed 0; a few seconds) into a temp directory. The crowd
@@ -14,9 +15,13 @@ turned into export rows, so the timed path is the one ``clear-study replay`` run
    fitted once each; ``--crowd-bootstrap`` resamples of them, default 0 here) and the
    corrections.
 
-Then, separately, the baselines at the paper's size: 10 participants with the CLI's
-default participant bootstrap (:data:`pipeline.baselines.CROWD_RESAMPLES` refits of
-each crowd-kit method), the part of a ``clear-study replay`` that grows with it.
+Then, separately, a replay at the paper's size: 10 participants with the CLI's default
+participant bootstrap (:data:`pipeline.baselines.CROWD_RESAMPLES` refits of each
+crowd-kit method), the part of a ``clear-study replay`` that grows with it. It runs
+twice: with ``jobs=1`` (every refit in this process, so its CPU time is all of it) and
+with ``--jobs`` worker processes (default: the cores, as the CLI), whose CPU time is
+the parent's only (the workers' shows in ``/usr/bin/time``'s total). Both must give
+the same report.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.baselines import CROWD_KIT_FAILURES, CROWD_RESAMPLES, crowd_kit_answers, vote_table  # noqa: E402
+from pipeline.baselines import CROWD_KIT_FAILURES, CROWD_RESAMPLES, crowd_kit_answers, default_jobs, vote_table  # noqa: E402
 from pipeline.crowd import draw_crowd  # noqa: E402
 from pipeline.pretrain import PretrainConfig, load_classifiers, pretrain, write_pretrained  # noqa: E402
 from pipeline.replay import replay_decisions, replay_report, select_labels  # noqa: E402
@@ -83,6 +88,8 @@ def main() -> int:
     parser.add_argument("--crowd-bootstrap", type=int, default=0, help="crowd-kit resamples in the big report (default 0)")
     parser.add_argument("--paper-crowd-bootstrap", type=int, default=CROWD_RESAMPLES,
                         help=f"crowd-kit resamples in the paper-sized report (default {CROWD_RESAMPLES}, the CLI's)")
+    parser.add_argument("--jobs", type=int, default=default_jobs(),
+                        help=f"worker processes for the paper-sized report's refits (default {default_jobs()}, the CLI's)")
     args = parser.parse_args()
     study = load_study()
 
@@ -133,6 +140,11 @@ def main() -> int:
         paper_size = replay_report(loaded.classifiers, small, study, loaded.grid, loaded.features, seed=0,
                                    crowd_resamples=args.paper_crowd_bootstrap)
         t_small = clock.lap()
+        clock = Clock()
+        parallel = replay_report(loaded.classifiers, small, study, loaded.grid, loaded.features, seed=0,
+                                 crowd_resamples=args.paper_crowd_bootstrap, jobs=args.jobs)
+        t_parallel = clock.lap()
+        assert parallel == paper_size, "the paper-sized report depends on --jobs"
 
     instances = n * R
     print(f"{args.participants} participants, {n} labels x {R} classifiers = {instances:,} instances")
@@ -147,10 +159,14 @@ def main() -> int:
     for method, (lap, outcome) in crowd_laps.items():
         print(f"  of which crowd-kit {method} once on {n} labels: {lap} ({outcome})")
     print(f"paper-sized replay (10 participants, 120 labels, {args.paper_crowd_bootstrap} crowd-kit resamples each of "
-          f"Dawid-Skene and MACE): {t_small}")
+          f"Dawid-Skene and MACE), jobs 1: {t_small}")
+    print(f"  the same with jobs {args.jobs}: {t_parallel} (CPU of this process only; same report)")
     print("baselines at that size: " + ", ".join(
         f"{name} {100 * b['accuracy']:.1f}%" if b["accuracy"] is not None else f"{name} n/a"
         for name, b in paper_size["baselines"].items()))
+    print("baselines at 10,000 participants: " + ", ".join(
+        f"{name} {100 * b['accuracy']:.1f}%" if b["accuracy"] is not None else f"{name} n/a ({b.get('error')})"
+        for name, b in report["baselines"].items()))
     return 0
 
 

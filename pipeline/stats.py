@@ -154,9 +154,7 @@ def bootstrap_weights(n: int, n_resamples: int, rng: np.random.Generator) -> np.
     ``b`` is ``values.T @ weights[:, b]``.
     """
     draws = rng.integers(0, n, size=(n_resamples, n))
-    weights = np.zeros((n, n_resamples))
-    np.add.at(weights, (draws, np.arange(n_resamples)[:, None]), 1.0)
-    return weights
+    return _draw_counts(draws, np.arange(n), n).T
 
 
 def distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
