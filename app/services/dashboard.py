@@ -33,13 +33,13 @@ from datetime import datetime, timedelta, timezone
 import numpy as np
 from sqlalchemy import Integer, String, Text, case, column, exists, func, select, table
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import aliased
+from sqlalchemy.orm import Session, aliased
 
 from app.core.db import write_transaction
 from app.export import export_participant_rows
 from app.models import Label, LabelEvent, Participant
 from app.services.crowd_quality import CrowdQuality, agreement_in_a_child_process, agreement_of
-from app.services.overview import status_lines, study_overview
+from app.services.overview import quality_page, status_lines, study_overview
 from app.services.study import RunningStudy
 from pipeline.quality import Agreement, QualityReport
 
@@ -91,7 +91,8 @@ class DashboardFigures:
         self.crowd = CrowdQuality(rs)
         #: include_debug -> (crowd version, time.monotonic() computed, crowd rows, report)
         self._reports: dict[bool, tuple[int, float, np.ndarray, QualityReport]] = {}
-        #: (crowd version, include_debug, flag, page, agreement's time and currency) -> study_overview
+        #: (report's version and time, include_debug, agreement's time and currency) -> study_overview,
+        #: (report's version and time, include_debug, flag, page) -> quality_page
         self._overviews: dict[tuple, dict] = {}
         #: include_debug -> (key, Agreement, epoch s computed)
         self._agreements: dict[bool, tuple[tuple, Agreement, float]] = {}
@@ -138,7 +139,7 @@ class DashboardFigures:
                 if (clip, step) in by_action and (include_debug or not debug):
                     by_action[(clip, step)][label] += n
             counts = self._status_counts(db, abandon_minutes, now)
-            quality = dict(self._overview(include_debug, flag, page))
+            quality = self._overview(include_debug, flag, page)
         statuses = Counter()
         for (status, screened, debug), n in counts.items():
             if include_debug or not debug:
@@ -157,18 +158,22 @@ class DashboardFigures:
                 "n_participants": sum(by_status[s] for s in STATUSES if s != "previewed"), "overview": quality}
 
     def _overview(self, include_debug: bool, flag: str | None, page: int) -> dict:
-        """study_overview of the crowd, recomputed only when the crowd or its agreement changed."""
+        """study_overview and the quality_page of the crowd, recomputed only when the flags or the
+        agreement changed."""
         # without debug participants both crowds are the same: one computation serves both
         include_debug = include_debug and bool(self.crowd.debug_[: self.crowd.n_rows].any())
         rows, report = self._report(include_debug)
         agreement = self._agreement(rows, report, include_debug)
         version, computed_at = self._reports[include_debug][:2]
-        key = (version, computed_at, include_debug, flag, page, agreement["computed_at"], agreement["current"])
-        if self._overviews.get(key) is None:
-            if len(self._overviews) >= 16:
-                self._overviews.clear()
-            self._overviews[key] = study_overview(self._rs, self.crowd, rows, report, agreement, flag=flag, page=page)
-        return self._overviews[key]
+        key = (version, computed_at, include_debug, agreement["computed_at"], agreement["current"])
+        page_key = (version, computed_at, include_debug, flag, page)
+        if len(self._overviews) >= 32:
+            self._overviews.clear()
+        if key not in self._overviews:
+            self._overviews[key] = study_overview(self._rs, self.crowd, rows, report, agreement)
+        if page_key not in self._overviews:
+            self._overviews[page_key] = quality_page(self.crowd, rows, report, flag=flag, page=page)
+        return {**self._overviews[key], **self._overviews[page_key]}
 
     def _report(self, include_debug: bool) -> tuple[np.ndarray, QualityReport]:
         """The crowd's rows and flags, recomputed when the crowd changed: on every change up to
@@ -262,7 +267,7 @@ class DashboardFigures:
         # saved at most every SAVE_EVERY_S: each save waits for the SQLite write lock behind the
         # participants' label writes, and a restart replays whatever events came after the last one
         if changed and time.monotonic() - self._saved_at >= SAVE_EVERY_S:
-            self._save(db)
+            self._save(db, in_background=True)
             self._saved_at = time.monotonic()
 
     def _load(self, db) -> bool:
@@ -278,24 +283,39 @@ class DashboardFigures:
         self._gaps = {int(i): float(t) for i, t in json.loads(mark.gaps).items()}
         return True
 
-    def _save(self, db) -> None:
-        """Store the tallies with the mark they belong to, in one transaction (a restart carries on from it)."""
-        study = self._rs.study.id
+    def _save(self, db, *, in_background: bool = False) -> None:
+        """Store the tallies with the mark they belong to, in one transaction (a restart carries on from it).
+
+        ``in_background``: a snapshot taken now, written by a thread on its own session, so that the
+        request does not wait for the SQLite write lock behind the participants' label writes (seconds
+        under load). Snapshots are whole: whichever lands last, a restart replays the events after it.
+        """
+        snapshot = (self._rs.study.id, dict(self._tallies), self._last_event_id, dict(self._gaps))
+        if not in_background:
+            self._write(db, *snapshot)
+            return
+        engine = db.get_bind()
+
+        def write() -> None:
+            with Session(engine) as own:
+                self._write(own, *snapshot)
+
+        threading.Thread(target=write, name="dashboard-tallies", daemon=True).start()
+
+    @staticmethod
+    def _write(db, study: str, tallies: dict, last_event_id: int, gaps: dict) -> None:
         try:
-            self._write(db, study)
+            with write_transaction(db):
+                db.execute(TALLIES.delete().where(TALLIES.c.study_id == study))
+                rows = [{"study_id": study, "clip": c, "step": s, "label": lab, "debug": d, "n": n}
+                        for (c, s, lab, d), n in tallies.items() if n]
+                if rows:
+                    db.execute(TALLIES.insert(), rows)
+                db.execute(MARKS.delete().where(MARKS.c.study_id == study))
+                db.execute(MARKS.insert().values(study_id=study, last_event_id=last_event_id,
+                                                 gaps=json.dumps({str(i): t for i, t in gaps.items()})))
         except IntegrityError:  # another worker saved its snapshot at the same moment: either will do
             pass
-
-    def _write(self, db, study: str) -> None:
-        with write_transaction(db):
-            db.execute(TALLIES.delete().where(TALLIES.c.study_id == study))
-            rows = [{"study_id": study, "clip": c, "step": s, "label": lab, "debug": d, "n": n}
-                    for (c, s, lab, d), n in self._tallies.items() if n]
-            if rows:
-                db.execute(TALLIES.insert(), rows)
-            db.execute(MARKS.delete().where(MARKS.c.study_id == study))
-            db.execute(MARKS.insert().values(study_id=study, last_event_id=self._last_event_id,
-                                             gaps=json.dumps({str(i): t for i, t in self._gaps.items()})))
 
     def _count_all(self, db) -> None:
         """The tallies from the labels table, and the last event id, in one statement (one snapshot)."""

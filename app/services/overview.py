@@ -38,15 +38,36 @@ QUALITY_PAGE_ROWS = 50
 
 
 def study_overview(rs: RunningStudy, crowd: CrowdQuality, rows: np.ndarray, report: QualityReport,
-                   agreement: dict, *, flag: str | None = None, page: int = 1) -> dict:
-    """The quality half of the dashboard for the crowd ``rows`` (CrowdQuality rows) and its ``report``.
+                   agreement: dict) -> dict:
+    """The quality half of the dashboard for the crowd ``rows`` (CrowdQuality rows) and its ``report``,
+    except the flag table's page (:func:`quality_page`)."""
+    rules = rs.study.checks.quality
+    # whole ms, as participants.csv gives them (round half to even, as Python's round)
+    medians = np.round(report.median_response_ms[np.isfinite(report.median_response_ms)])
+    return {
+        "target": rs.study.target_participants,
+        "orders": _orders(rs, crowd.order_counts(rows)),
+        "flag_counts": {name: int(report.flags[name].sum()) for name in FLAGS},
+        "excluded": int(report.excluded.sum()),
+        "flag_meanings": FLAG_MEANINGS,
+        "exclude_rules": rules.exclude,
+        "agreement": agreement["agreement"],
+        "agreement_computed_at": agreement["computed_at"],
+        "agreement_current": agreement["current"],
+        "response_times": _histogram(crowd.answer_times(rows), rules.speeding_floor_ms),
+        "median_times": _histogram(medians, rules.speeding_median_ms),
+    }
+
+
+def quality_page(crowd: CrowdQuality, rows: np.ndarray, report: QualityReport, *, flag: str | None = None,
+                 page: int = 1) -> dict:
+    """One page of the flag table of the crowd ``rows``.
 
     ``flag``: list only participants with this flag raised (a FLAGS name, "excluded" or "any"; None:
     everyone), excluded ones first, then flagged ones, newest first within each, QUALITY_PAGE_ROWS
     to a ``page`` (1-based). ``page_columns``: the page's participant ids, in order, to their
     quality columns, for export_participant_rows.
     """
-    rules = rs.study.checks.quality
     raised = np.zeros(len(rows), dtype=bool)
     for name in FLAGS:
         raised |= report.flags[name]
@@ -61,24 +82,8 @@ def study_overview(rs: RunningStudy, crowd: CrowdQuality, rows: np.ndarray, repo
     page = min(max(1, page), pages)
     shown = ordered[(page - 1) * QUALITY_PAGE_ROWS: page * QUALITY_PAGE_ROWS]
     columns = participant_columns(report, shown.tolist())
-    # whole ms, as participants.csv gives them (round half to even, as Python's round)
-    medians = np.round(report.median_response_ms[np.isfinite(report.median_response_ms)])
-    return {
-        "target": rs.study.target_participants,
-        "orders": _orders(rs, crowd.order_counts(rows)),
-        "flag_counts": {name: int(report.flags[name].sum()) for name in FLAGS},
-        "excluded": int(report.excluded.sum()),
-        "flag_meanings": FLAG_MEANINGS,
-        "exclude_rules": rules.exclude,
-        "flag_filter": flag,
-        "n_matching": len(ordered), "page": page, "pages": pages, "page_size": QUALITY_PAGE_ROWS,
-        "page_columns": {int(ids[i]): c for i, c in zip(shown.tolist(), columns)},
-        "agreement": agreement["agreement"],
-        "agreement_computed_at": agreement["computed_at"],
-        "agreement_current": agreement["current"],
-        "response_times": _histogram(crowd.answer_times(rows), rules.speeding_floor_ms),
-        "median_times": _histogram(medians, rules.speeding_median_ms),
-    }
+    return {"flag_filter": flag, "n_matching": len(ordered), "page": page, "pages": pages,
+            "page_size": QUALITY_PAGE_ROWS, "page_columns": {int(ids[i]): c for i, c in zip(shown.tolist(), columns)}}
 
 
 def status_lines(rs: RunningStudy, counts: Counter) -> tuple[list[dict], int, float | None, float | None]:
