@@ -16,6 +16,15 @@ from app.rendering import scene as sc
 
 #: ITU-R BT.601 luma weights: the grey a black-and-white screen or print shows.
 LUMA_WEIGHTS = (0.299, 0.587, 0.114)
+#: The parts of the Fetch arm a viewer names, from the shoulder to the fingers, and the
+#: bodies (``robot0:`` prefix omitted) that make up each.
+ARM_PARTS = {
+    "upper arm": ("shoulder_lift_link", "upperarm_roll_link"),
+    "elbow": ("elbow_flex_link",),
+    "forearm": ("forearm_roll_link",),
+    "wrist": ("wrist_flex_link", "wrist_roll_link"),
+    "gripper": ("gripper_link", "r_gripper_finger_link", "l_gripper_finger_link"),
+}
 
 
 @dataclass(frozen=True)
@@ -25,6 +34,7 @@ class FrameReading:
     * ``grid_fraction``: area of the grid's projected outline / frame area;
     * ``grid_hidden_fraction``: share of that outline's pixels showing the robot;
     * ``robot_fraction``: pixels showing the robot / all pixels;
+    * ``arm_pixels``: pixels showing each part of :data:`ARM_PARTS`, by name;
     * ``object_pixels``: pixels showing each cube, by role ("goal", "distractor");
     * ``object_grey``: mean luma (0-255) of each cube's pixels;
     * ``gripper_cell``: the cell nearest below the gripper; ``gripper_cell_visible``:
@@ -35,6 +45,7 @@ class FrameReading:
     grid_fraction: float
     grid_hidden_fraction: float
     robot_fraction: float
+    arm_pixels: dict[str, int]
     object_pixels: dict[str, int]
     object_grey: dict[str, float]
     gripper_cell: tuple[int, int]
@@ -92,6 +103,10 @@ class FrameReader:
         self._visible_cell = (self._grid, *self._objects.values())
         robot_bodies = [b for b in range(model.nbody) if model.body(b).name.startswith("robot0:")]
         self._robot = np.flatnonzero(np.isin(model.geom_bodyid, robot_bodies))
+        self._arm = {
+            part: np.flatnonzero(np.isin(model.geom_bodyid, [model.body(f"robot0:{b}").id for b in bodies]))
+            for part, bodies in ARM_PARTS.items()
+        }
         n = scene.study.grid_size
         corners = scene.project(grid_corners(n))
         self.grid_outline_px = corners
@@ -103,7 +118,9 @@ class FrameReader:
         scene = self.scene
         seg = scene.segmentation()
         ids, types = seg[..., 0], seg[..., 1]
-        robot = (types == self._geom) & np.isin(ids, self._robot)
+        geoms = np.where(types == self._geom, ids, -1)
+        robot = np.isin(geoms, self._robot)
+        arm_pixels = {part: int(np.isin(geoms, arm).sum()) for part, arm in self._arm.items()}
         grey = frame.astype(float) @ np.array(LUMA_WEIGHTS)
         object_pixels, object_grey = {}, {}
         for which, gid in self._objects.items():
@@ -124,6 +141,7 @@ class FrameReader:
             grid_fraction=self._grid_fraction,
             grid_hidden_fraction=float(robot[self._grid_mask].mean()),
             robot_fraction=float(robot.mean()),
+            arm_pixels=arm_pixels,
             object_pixels=object_pixels,
             object_grey=object_grey,
             gripper_cell=cell,

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from app.rendering.errors import RenderError
-from pipeline.study import Cell, StudyDefinition
+from pipeline.study import Cell, StudyCamera, StudyDefinition
 
 #: Centre of the grid on the tabletop, world (x, y) in metres.
 GRID_CENTRE_XY = (1.30, 0.75)
@@ -224,14 +224,8 @@ class FetchGridScene:
         # The arm's blue covers would compete with the blue cube the participants judge by.
         blue = np.all(np.abs(self.model.geom_rgba[:, :3] - FETCH_BLUE_RGB) < 0.01, axis=1)
         self.model.geom_rgba[blue, :3] = ARM_GREY_RGB
-        cam = study.camera
         self.camera = mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
-        self.camera.lookat[:] = cam.lookat
-        self.camera.distance = cam.distance_m
-        self.camera.azimuth = cam.azimuth_deg
-        self.camera.elevation = cam.elevation_deg
-        self.model.vis.global_.fovy = cam.fovy_deg
         self.renderer = mujoco.Renderer(self.model, height, width)
         s = object_side(study.grid_size)
         self.hover_z = TABLE_TOP_Z + s + HOVER_CLEARANCE_M + FINGERTIP_BELOW_GRIP_M
@@ -239,8 +233,20 @@ class FetchGridScene:
         self._object_cells = {study.goal, study.distractor}
         self._start = study.start
         mujoco.mj_forward(self.model, self.data)
+        self.set_camera(study.camera)
+
+    def set_camera(self, camera: StudyCamera) -> None:
+        """View the scene from ``camera`` from now on (the clips use the study's; the
+        instructions' still a wider one, see app.rendering.stills.overview_camera)."""
+        mujoco = self._mujoco
+        self.camera.lookat[:] = camera.lookat
+        self.camera.distance = camera.distance_m
+        self.camera.azimuth = camera.azimuth_deg
+        self.camera.elevation = camera.elevation_deg
+        self.model.vis.global_.fovy = camera.fovy_deg
+        self.view = camera
         self.renderer.update_scene(self.data, camera=self.camera)
-        # The view is fixed, so its projection is read once from the camera MuJoCo renders
+        # A view is fixed, so its projection is read once from the camera MuJoCo renders
         # with: mono rendering averages the scene's two eye cameras (mjr_render does the same).
         gl = mujoco.mjv_averageCamera(self.renderer.scene.camera[0], self.renderer.scene.camera[1])
         self._eye = np.array(gl.pos, dtype=float)
@@ -249,6 +255,11 @@ class FetchGridScene:
         # mjr_render widens a frustum of width 0 to the viewport's aspect ratio.
         self._half_h = (gl.frustum_top - gl.frustum_bottom) / 2 / gl.frustum_near
         self._centre_v = (gl.frustum_top + gl.frustum_bottom) / 2 / gl.frustum_near
+
+    @property
+    def view_axes(self) -> np.ndarray:
+        """The current view's unit vectors in world coordinates, rows (right, up, forward), shape (3, 3)."""
+        return self._axes.copy()
 
     def close(self) -> None:
         self.renderer.close()

@@ -165,11 +165,72 @@ def test_the_robot_shows_but_hides_only_cells_behind_the_gripper(framing, study)
     starts = {p.name: p.cells[0] for p in study.paths}
     for name, frames in readings.items():
         if starts[name] == study.start:  # the check clips start nearer the cubes, the wrist over a cell
-            assert frames[0][0].grid_hidden_fraction == 0.0, "at the start the whole grid is in view"
+            # at most the fingertips over the far row touch the grid's far edge
+            assert frames[0][0].grid_hidden_fraction <= 0.002, "at the start the whole grid is in view"
         for r, _ in frames:
             assert 0.05 <= r.robot_fraction <= 0.25, (name, r.robot_fraction)
             # the wrist above the gripper covers cells on the robot's side of it, never more
             assert r.grid_hidden_fraction <= 0.12, (name, r.grid_hidden_fraction)
+
+
+#: Pixels (at FRAMING_SIZE, 0.4 % of the frame) from which a part of the arm counts as in view.
+ARM_PART_PIXELS = 300
+
+
+def test_the_arm_reaches_in_recognisably_in_every_frame(framing):
+    """The wrist and the gripper show in every frame and the forearm above them in at least
+    a third of the frames; the robot takes 10-20 % of the frame. (The upper arm and elbow are
+    0.55-0.7 m above the table: no view keeping the grid at 45 % of the frame shows them,
+    so the instructions' still shows them, see the overview test below.)"""
+    _, readings, _, _ = framing
+    frames = [r for clip in readings.values() for r, _ in clip]
+    for r in frames:
+        assert min(r.arm_pixels["wrist"], r.arm_pixels["gripper"]) >= ARM_PART_PIXELS, r.arm_pixels
+        assert 0.10 <= r.robot_fraction <= 0.20, r.robot_fraction
+    forearm = np.mean([r.arm_pixels["forearm"] >= ARM_PART_PIXELS for r in frames])
+    assert forearm >= 1 / 3, forearm
+
+
+def test_the_guides_overview_shows_the_whole_arm_and_both_cubes(study):
+    from app.rendering.stills import INK, INSET_SCALE, OUTLINE, guide_still, overview_camera
+
+    configure_gl()
+    width, height = FRAMING_SIZE
+    scene = scene_module.FetchGridScene(study, width, height)
+    try:
+        scene.reset(study.start)
+        plain = scene.render()
+        overview = overview_camera(scene)
+        assert scene.view == study.camera, "the clips' camera is restored"
+        scene.set_camera(overview)
+        reader = FrameReader(scene)
+        whole = reader.read(scene.render())
+        scene.set_camera(study.camera)
+        guide = guide_still(scene)
+        assert scene.view == study.camera
+        n = study.grid_size
+        cell_px = max(np.linalg.norm(scene.project(np.array([[*scene_module.cell_centre(c, n), 0.4]]))[0]
+                                     - scene.project(np.array([[*scene_module.cell_centre((0, 0), n), 0.4]]))[0])
+                      for c in ((1, 0), (0, 1)))
+        cubes = {w: scene.project(np.array([[*scene_module.cell_centre(study.objects_cell(w), n),
+                                              scene_module.TABLE_TOP_Z + scene_module.GRID_THICKNESS_M
+                                              + scene_module.object_side(n) / 2]]))[0] for w in ("goal", "distractor")}
+    finally:
+        scene.close()
+    # every part of the arm, from the upper arm to the fingers, and both cubes are in the overview
+    assert min(whole.arm_pixels.values()) >= ARM_PART_PIXELS, whole.arm_pixels
+    assert min(whole.object_pixels.values()) >= 20, whole.object_pixels
+    assert np.all((reader.grid_outline_px >= 0) & (reader.grid_outline_px <= [width, height]))
+    # the inset sits in the top-left corner; the start frame shows elsewhere
+    w, h = round(INSET_SCALE * width), round(INSET_SCALE * height)
+    assert not np.array_equal(guide[:h, :w], plain[:h, :w])
+    assert np.array_equal(guide[-h // 2:, :w], plain[-h // 2:, :w]), "nothing drawn on the grid's near rows"
+    # each cube is ringed: the ring at 0.75 of a cell around its centre is white or black all round
+    for which, (u, v) in cubes.items():
+        for angle in np.linspace(0, 2 * np.pi, 12, endpoint=False):
+            x, y = u + 0.75 * cell_px * np.cos(angle), v + 0.75 * cell_px * np.sin(angle)
+            patch = guide[int(y) - 1:int(y) + 2, int(x) - 1:int(x) + 2].reshape(-1, 3)
+            assert any(tuple(p) in (INK, OUTLINE) for p in patch), (which, angle)
 
 
 def test_red_and_blue_differ_in_grey_in_every_frame(framing):
@@ -213,7 +274,7 @@ def test_camera_is_a_study_setting(study, tmp_path):
 
     assert study.camera == StudyCamera()
     upward = tmp_path / "upward.toml"
-    upward.write_text(default_study_path().read_text().replace("elevation_deg = -58.0", "elevation_deg = 10.0"))
+    upward.write_text(default_study_path().read_text().replace("elevation_deg = -59.0", "elevation_deg = 10.0"))
     with pytest.raises(ValueError, match=r"camera\.elevation_deg: Input should be less than or equal to 0"):
         load_study(upward)
     moved = study.model_copy(update={"camera": StudyCamera(elevation_deg=-80.0)})
