@@ -1,6 +1,6 @@
 """Cold render time of the paper study's four clips at the default size, and how readable they are.
 
-Usage: .venv/bin/python bench/render.py [--width 640 --height 480 --fps 30 --repeat 1] [--framing]
+Usage: .venv/bin/python bench/render.py [--width 640 --height 480 --fps 30 --repeat 1] [--framing | --search]
 
 Each repeat renders into a fresh temporary media directory (nothing cached) and
 prints the wall time, the frames rendered and frames per second, including the
@@ -11,6 +11,14 @@ app.rendering.framing and prints the worst case of each figure of issue #13: the
 grid's share of the frame, the share of the grid the robot hides, the smallest cube,
 whether the gripper's cell was always in view, the smallest per-move shift of the
 gripper (share of the frame's width) and the smallest grey-level gap of the cubes.
+
+``--search`` explores cameras (at 320x240 by default): for each heading, elevation,
+lens and lookat (the grid's centre, or moved toward the robot), the distance at which
+the grid covers 45.5 % of the frame, then every frame of every clip at 5 fps read as
+in ``--framing``. It prints, per camera, whether issue #13's rules hold (grid in the
+frame, both cubes >= 0.5 % of the frame, gripper's cell in view, shift >= 8 %, robot
+hiding <= 12 % of the grid) and the share of frames in which each part of the arm
+shows with >= 0.4 % of the frame's pixels. This is how the default camera was chosen.
 """
 
 from __future__ import annotations
@@ -29,9 +37,12 @@ def main() -> None:
     parser.add_argument("--fps", type=int, default=30)
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--framing", action="store_true", help="measure the framing instead of timing a render")
+    parser.add_argument("--search", action="store_true", help="explore cameras at 320x240 (see above)")
     args = parser.parse_args()
     if args.framing:
         return framing(args.width, args.height, args.fps)
+    if args.search:
+        return search()
 
     from app.rendering import ensure_rendered
     from app.rendering.scene import ClipTiming
@@ -98,6 +109,84 @@ def framing(width: int, height: int, fps: int) -> None:
         f"{min(cube):.2%}; gripper's cell always in view: {cell_always}; smallest move shift {min(shift):.1%} "
         f"of the width; smallest red/blue grey gap {min(grey):.0f}/255"
     )
+
+
+#: The cameras --search tries: headings (180 faces the robot from beyond the table, 0 looks
+#: over its shoulder, 90/270 from its sides), elevations, vertical lenses, and how far the
+#: lookat moves from the grid's centre toward the robot (m).
+SEARCH_AZIMUTHS = (0.0, 90.0, 135.0, 165.0, 180.0, 195.0, 225.0, 270.0)
+SEARCH_ELEVATIONS = (-45.0, -52.0, -59.0, -66.0, -80.0)
+SEARCH_FOVY = (10.0, 30.0)
+SEARCH_SHIFTS = (0.0, 0.055)
+SEARCH_GRID_FRACTION = 0.455
+
+
+def search(width: int = 320, height: int = 240) -> None:
+    import itertools
+
+    import mujoco
+    import numpy as np
+
+    from app.rendering import scene as sc
+    from app.rendering.framing import ARM_PARTS, FrameReader, grid_corners, polygon_area
+    from app.rendering.gl import configure_gl
+    from pipeline.study import StudyCamera, load_study
+
+    configure_gl()
+    study = load_study()
+    start = time.perf_counter()
+    scene = sc.FetchGridScene(study, width, height)
+    timing = sc.ClipTiming(fps=5, start_frames=1, action_frames=3, end_frames=1)
+    # the arm's state in every frame of every clip, replayed under each camera
+    states, ends = [], []
+    for path in study.paths:
+        for i, _ in enumerate(scene.play(path.cells, timing)):
+            states.append((scene.data.qpos.copy(), scene.data.qvel.copy(), scene.data.mocap_pos.copy()))
+        ends.append(np.array([[*sc.cell_centre(c, study.grid_size), scene.hover_z] for c in path.cells]))
+    corners = grid_corners(study.grid_size)
+
+    def grid_share(camera: StudyCamera) -> tuple[float, bool]:
+        scene.set_camera(camera)
+        px = scene.project(corners)
+        return polygon_area(px) / (width * height), bool(np.all((px >= 0) & (px <= [width, height])))
+
+    tried = feasible = 0
+    print(f"camera search over {len(states)} frames of {study.id} at {width}x{height}")
+    try:
+        for az, el, fovy, shift in itertools.product(SEARCH_AZIMUTHS, SEARCH_ELEVATIONS, SEARCH_FOVY, SEARCH_SHIFTS):
+            tried += 1
+            lookat = (sc.GRID_CENTRE_XY[0] - shift, sc.GRID_CENTRE_XY[1], sc.TABLE_TOP_Z)
+            camera = StudyCamera(lookat=lookat, azimuth_deg=az, elevation_deg=el, fovy_deg=fovy)
+            near, far = 0.2, 8.0  # the grid's share falls as the camera moves away
+            while far - near > 0.002:
+                mid = (near + far) / 2
+                near, far = (mid, far) if grid_share(camera.model_copy(update={"distance_m": mid}))[0] > SEARCH_GRID_FRACTION else (near, mid)
+            camera = camera.model_copy(update={"distance_m": round(near, 3)})
+            share, inside = grid_share(camera)
+            label = f"az {az:5.1f} el {el:5.1f} fovy {fovy:4.1f} lookat -{shift:.3f} d {camera.distance_m:.2f}"
+            if not inside:
+                print(f"{label}: the grid cannot cover {SEARCH_GRID_FRACTION:.1%} inside the frame")
+                continue
+            reader = FrameReader(scene)
+            shown = {part: 0 for part in ARM_PARTS}
+            cube, hidden, cell = 1.0, 0.0, True
+            for qpos, qvel, mocap in states:
+                scene.data.qpos[:], scene.data.qvel[:], scene.data.mocap_pos[:] = qpos, qvel, mocap
+                mujoco.mj_forward(scene.model, scene.data)
+                r = reader.read(scene.render())
+                for part, n in r.arm_pixels.items():
+                    shown[part] += n >= 0.004 * width * height
+                cube = min(cube, min(r.object_pixels.values()) / (width * height))
+                hidden, cell = max(hidden, r.grid_hidden_fraction), cell and r.gripper_cell_visible
+            shift_px = min(float(np.linalg.norm(np.diff(scene.project(e), axis=0), axis=1).min()) for e in ends)
+            ok = cube >= 0.005 and cell and shift_px / width >= 0.08 and hidden <= 0.12
+            feasible += ok
+            print(f"{label}: rules {'hold' if ok else 'fail'} (grid {share:.1%}, cube {cube:.2%}, cell {cell}, "
+                  f"shift {shift_px / width:.1%}, hides {hidden:.1%}); arm parts shown in "
+                  + ", ".join(f"{part} {k / len(states):.0%}" for part, k in shown.items()), flush=True)
+    finally:
+        scene.close()
+    print(f"{feasible} of {tried} cameras meet the rules; {time.perf_counter() - start:.0f} s")
 
 
 if __name__ == "__main__":
