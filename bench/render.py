@@ -115,9 +115,9 @@ def framing(width: int, height: int, fps: int) -> None:
 #: over its shoulder, 90/270 from its sides), elevations, vertical lenses, and how far the
 #: lookat moves from the grid's centre toward the robot (m).
 SEARCH_AZIMUTHS = (0.0, 90.0, 135.0, 165.0, 180.0, 195.0, 225.0, 270.0)
-SEARCH_ELEVATIONS = (-45.0, -52.0, -59.0, -66.0, -80.0)
+SEARCH_ELEVATIONS = (-45.0, -52.0, -56.0, -59.0, -66.0, -80.0)
 SEARCH_FOVY = (10.0, 30.0)
-SEARCH_SHIFTS = (0.0, 0.055)
+SEARCH_SHIFTS = (0.0, 0.065)
 SEARCH_GRID_FRACTION = 0.455
 
 
@@ -160,7 +160,8 @@ def search(width: int = 320, height: int = 240) -> None:
             near, far = 0.2, 8.0  # the grid's share falls as the camera moves away
             while far - near > 0.002:
                 mid = (near + far) / 2
-                near, far = (mid, far) if grid_share(camera.model_copy(update={"distance_m": mid}))[0] > SEARCH_GRID_FRACTION else (near, mid)
+                larger = grid_share(camera.model_copy(update={"distance_m": mid}))[0] > SEARCH_GRID_FRACTION
+                near, far = (mid, far) if larger else (near, mid)
             camera = camera.model_copy(update={"distance_m": round(near, 3)})
             share, inside = grid_share(camera)
             label = f"az {az:5.1f} el {el:5.1f} fovy {fovy:4.1f} lookat -{shift:.3f} d {camera.distance_m:.2f}"

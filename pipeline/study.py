@@ -172,26 +172,26 @@ class ConnectSettings(_Frozen):
 class StudyCamera(_Frozen):
     """Where the videos' fixed camera stands: it looks at ``lookat`` from ``distance_m`` away.
 
-    The defaults look down at the grid from beyond the table, 59° above it, facing the
+    The defaults look down at the grid from beyond the table, 56° above it, facing the
     robot, through a long lens (10°, from 2.45 m) so that the arm above the gripper looks
-    no larger than it is: the grid covers 47% of the frame, one move shifts the gripper
-    by at least 8.9% of the frame's width, the wrist and gripper are in view in every
-    frame and the forearm in over a third of them, and the arm reaches in from the top edge,
-    hiding at most 12% of the grid, only cells behind the gripper (measured in
+    no larger than it is: the grid covers 46% of the frame, one move shifts the gripper
+    by at least 8.6% of the frame's width, the wrist and gripper are in view in every
+    frame and the forearm in over a third of them, and the arm reaches in from the top
+    edge, hiding at most 11% of the grid, only cells behind the gripper (measured in
     tests/app/test_rendering.py). The upper arm and elbow, 0.55-0.7 m above the table,
-    cannot be in such a frame; the instructions' still shows the whole robot in an inset
-    (app.rendering.stills).
+    cannot be in such a frame (``bench/render.py --search``); the instructions' still
+    shows the whole robot in an inset (app.rendering.stills).
     """
 
     lookat: tuple[float, float, float] = Field(
-        default=(1.245, 0.75, 0.40), description="world point (x, y, z) in metres at the frame's centre"
+        default=(1.235, 0.75, 0.40), description="world point (x, y, z) in metres at the frame's centre"
     )
     distance_m: float = Field(default=2.45, gt=0.05, le=10.0, description="camera to lookat, metres")
     azimuth_deg: float = Field(
         default=180.0, ge=-360.0, le=360.0,
         description="heading around the vertical; 180 faces the robot from beyond the table",
     )
-    elevation_deg: float = Field(default=-59.0, ge=-90.0, le=0.0, description="-90 is straight down")
+    elevation_deg: float = Field(default=-56.0, ge=-90.0, le=0.0, description="-90 is straight down")
     fovy_deg: float = Field(default=10.0, gt=5.0, lt=120.0, description="vertical field of view")
 
 

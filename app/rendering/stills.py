@@ -112,7 +112,7 @@ def _label(draw, xy, text: str, font, anchor: str) -> None:
 
 
 def overview_camera(scene: sc.FetchGridScene) -> StudyCamera:
-    """A view of the whole robot and the grid, turned a little from the study's camera, for ``scene``'s current pose.
+    """A view of the whole robot and the grid for ``scene``'s current pose, turned a little from the study's camera.
 
     The clips' camera cannot show the upper arm and elbow (0.55-0.7 m above the
     table) while the grid fills 45 % of the frame, so the instructions show them here.
@@ -282,7 +282,7 @@ def write_stills(study: StudyDefinition, out_dir: Path, *, width: int, height: i
         f"![Both cubes and a good and a bad move](guide.png)",
         "",
         f"The instructions' still: the {study.objects[told].name} (judged by) and the "
-        f"{study.objects[other].name}, a good and a bad first move.",
+        f"{study.objects[other].name}, a good and a bad first move, and top left the whole robot at its table.",
         "",
         "| Clip | Still (last frame, path drawn) | The paper's description |",
         "| --- | --- | --- |",

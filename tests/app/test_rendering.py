@@ -274,7 +274,7 @@ def test_camera_is_a_study_setting(study, tmp_path):
 
     assert study.camera == StudyCamera()
     upward = tmp_path / "upward.toml"
-    upward.write_text(default_study_path().read_text().replace("elevation_deg = -59.0", "elevation_deg = 10.0"))
+    upward.write_text(default_study_path().read_text().replace("elevation_deg = -56.0", "elevation_deg = 10.0"))
     with pytest.raises(ValueError, match=r"camera\.elevation_deg: Input should be less than or equal to 0"):
         load_study(upward)
     moved = study.model_copy(update={"camera": StudyCamera(elevation_deg=-80.0)})
