@@ -10,7 +10,8 @@ one-off GL backend probe, scene compilation and MP4 + WebM encoding.
 app.rendering.framing and prints the worst case of each figure of issue #13: the
 grid's share of the frame, the share of the grid the robot hides, the smallest cube,
 whether the gripper's cell was always in view, the smallest per-move shift of the
-gripper (share of the frame's width) and the smallest grey-level gap of the cubes.
+gripper (share of the frame's width), the smallest grey-level gap of the cubes and how
+much of the arm shows.
 
 ``--search`` explores cameras (at 320x240 by default): for each heading, elevation,
 lens and lookat (the grid's centre, or moved toward the robot), the distance at which
@@ -85,6 +86,7 @@ def framing(width: int, height: int, fps: int) -> None:
     scene = sc.FetchGridScene(study, width, height)
     reader = FrameReader(scene)
     hidden, robot, cube, grey, shift, frames, cell_always = 0.0, [], [], [], [], 0, True
+    arm = {part: [] for part in ("forearm", "wrist", "gripper")}
     try:
         for path in study.paths:
             ends = []
@@ -96,6 +98,8 @@ def framing(width: int, height: int, fps: int) -> None:
                 cube.append(min(r.object_pixels.values()) / (width * height))
                 grey.append(abs(r.object_grey["goal"] - r.object_grey["distractor"]))
                 cell_always &= r.gripper_cell_visible
+                for part, shares in arm.items():
+                    shares.append(r.arm_pixels[part] / (width * height))
                 if i == 0 or (i - timing.start_frames + 1) % timing.action_frames == 0 and i >= timing.start_frames:
                     ends.append(r.gripper_px)
             ends = np.array(ends[: len(path.cells)])
@@ -107,7 +111,9 @@ def framing(width: int, height: int, fps: int) -> None:
         f"in {time.perf_counter() - start:.1f} s: grid {r.grid_fraction:.1%} of the frame; robot hides at most "
         f"{hidden:.1%} of the grid; robot {min(robot):.1%}-{max(robot):.1%} of the frame; smallest cube "
         f"{min(cube):.2%}; gripper's cell always in view: {cell_always}; smallest move shift {min(shift):.1%} "
-        f"of the width; smallest red/blue grey gap {min(grey):.0f}/255"
+        f"of the width; smallest red/blue grey gap {min(grey):.0f}/255; smallest wrist {min(arm['wrist']):.2%} "
+        f"and gripper {min(arm['gripper']):.2%} of the frame; forearm on >= 0.4 % of the frame in "
+        f"{np.mean(np.array(arm['forearm']) >= 0.004):.0%} of the frames"
     )
 
 
