@@ -445,8 +445,9 @@ def _sqlite_rebuild(conn, rt: TeachRuntime, participant_id: int) -> _Live | None
 
 
 def _abort(w: TeachWrite) -> None:
-    """The transaction of ``w`` failed: drop a learner it moved on, so it is rebuilt from the database."""
-    if w._advanced is not None:
+    """The transaction of ``w`` failed: drop the learner it used (moved on, or rebuilt from rows of
+    this transaction that are now rolled back), so the next request rebuilds it from what was committed."""
+    if w._participant is not None:
         w.runtime.forget(w._participant)
     w._participant, w._live, w._advanced = None, None, None
 
