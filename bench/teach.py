@@ -209,6 +209,21 @@ def in_process(sessions: int, profile: bool) -> None:
         app.state.engine.dispose()
     print(f"in-process: {sessions} sessions, {n} answers: {1000 * cpu / n:.3f} ms of CPU per answer"
           + (" (profiled: slower)" if profile else ""))
+    from pipeline.teach import TeachLearner, plan_for
+
+    plan = plan_for(study.teach, study.grid_size, study.start, study.goal, study.distractor, study.steps_per_episode)
+    cpu0, answers, ends = time.process_time(), 0, 0.0
+    for seed in range(sessions):
+        learner = TeachLearner(plan, seed)
+        while not learner.done_:
+            t0 = time.process_time()
+            outcome = learner.answer(1)
+            answers += 1
+            if outcome.episodes:
+                ends += time.process_time() - t0
+    cpu = time.process_time() - cpu0
+    print(f"  the learner alone: {1000 * cpu / answers:.3f} ms of CPU per answer (construction included); "
+          f"an episode-ending answer (with its unsupervised episodes) {1000 * ends / (sessions * plan.taught):.2f} ms")
     if profiler:
         pstats.Stats(profiler).sort_stats("tottime").print_stats(25)
 
