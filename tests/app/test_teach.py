@@ -400,3 +400,14 @@ def test_queued_answers_are_acknowledged_only_after_their_group_commits(make_tea
         assert count(db, TeachFeedback) == 3
         for i, (session, _) in enumerate(people):
             assert client.get("/api/teach/session", headers=session["headers"]).json() == replies[i].json()
+
+
+def test_no_answer_is_refused_where_the_study_does_not_offer_it(teach_client, db):
+    runtime = teach_client.app.state.teach_runtime
+    runtime.settings = runtime.settings.model_copy(update={"allow_no_answer": False})
+    session, state = begin(teach_client)
+    r = teach_client.post("/api/teach/answer", headers=session["headers"],
+                          json={"episode": 1, "step": 0, "answer": "none", "response_ms": 5})
+    assert r.status_code == 422 and r.json()["detail"] == "this study does not offer 'none'"
+    assert count(db, TeachFeedback) == 0
+    assert answer(teach_client, session, state, "good")["answered"] == 1
