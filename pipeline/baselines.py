@@ -147,7 +147,9 @@ def mace_e_step(spamming: np.ndarray, thetas: np.ndarray, tasks: np.ndarray, wor
     and a task's joint is ``prod_i f_i(l) / L``: crowd-kit's own formulas, but the
     product is a sum of logs, normalised per task with logsumexp, so it cannot underflow.
 
-    Returns the log marginal likelihood (sum over tasks, nats); the posterior of each
+    Returns the log marginal likelihood (sum over tasks, nats; exact, where crowd-kit adds
+    1e-8 inside the log to survive its underflowed 0; fit() uses it only to rank
+    restarts); the posterior of each
     task's true label ``(T, L)`` (rows sum to 1); the expected spamming-label counts
     ``(W, L)``; and the expected (spamming, knowing) counts ``(W, 2)``. The last two are
     indexed by worker and label code, the order of ``spamming`` and ``thetas``.
