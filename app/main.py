@@ -30,6 +30,7 @@ from app.core.http import (BodyLimitMiddleware, DatabaseSlotsMiddleware, Securit
                            SingleValuedHeadersMiddleware)
 from app.core.security import resolve_pseudonym_secret
 from app.services.dashboard import DashboardFigures
+from app.services.labels import PostgresLabelWriter
 from app.services.limits import SessionStartLimits
 from app.study_media import StudyMedia, find_rendered, load_media_set
 from app.services.study import RunningStudy, record_study
@@ -81,6 +82,8 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     if is_sqlite_file(engine):
         app.state.wal_checkpointer = WalCheckpointer(engine, bound_bytes=settings.WAL_BOUND_MB * 2**20)
     app.state.sessionmaker = sessionmaker
+    #: PostgreSQL's label group commit, started by the lifespan on the serving event loop
+    app.state.postgres_label_writer = None
     app.state.running_study = running
     app.state.session_limits = SessionStartLimits.from_settings(settings)
     app.state.dashboard = DashboardFigures(running)
@@ -115,16 +118,21 @@ def _limit_worker_threads(n_threads: int):
 
     With dozens of threads runnable, the one holding the SQLite writer lock waits
     for the GIL behind all the others and throughput collapsed (bench/server.py:
-    ~130 labels/s at 50 concurrent participants with 40 threads).
+    ~130 labels/s at 50 concurrent participants with 40 threads). It also starts and
+    stops what lives on the serving event loop: PostgreSQL's label writer and the master watch.
     """
 
     @asynccontextmanager
-    async def lifespan(_app: FastAPI):
+    async def lifespan(app: FastAPI):
         anyio.to_thread.current_default_thread_limiter().total_tokens = n_threads
         stop_watch = watch_master()  # a worker of `serve --workers N` ends with its master
+        writer = app.state.postgres_label_writer = PostgresLabelWriter.for_engine(app.state.engine)
         try:
             yield
         finally:
+            app.state.postgres_label_writer = None
+            if writer is not None:
+                await writer.close()
             if stop_watch is not None:
                 stop_watch.set()
 

@@ -6,7 +6,10 @@ Connection: building and ORM-executing Core statements per request cost about te
 more than the database work itself (measured with cProfile on SQLite).
 
 On a SQLite file the label route uses ``SQLiteLabelWriter`` instead: the same upsert
-and event, group-committed by one writer thread on the raw sqlite3 connection.
+and event, group-committed by one writer thread on the raw sqlite3 connection. On
+PostgreSQL it uses ``PostgresLabelWriter``: one statement per label (token, state,
+revision cap, upsert and event together), group-committed on the event loop through
+psycopg's async connection in pipeline mode.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import asyncio
 import queue
 import sqlite3
 import threading
+from collections import deque
 from dataclasses import dataclass
 
 from sqlalchemy import DateTime, Engine, text
@@ -128,6 +132,12 @@ class LabelWrite:
     max_revisions: int
     loop: asyncio.AbstractEventLoop | None = None
     future: asyncio.Future | None = None
+    #: statements run for it so far (PostgresLabelWriter runs one again after a concurrent change)
+    tries: int = 0
+
+
+#: what a writer's ``save`` returns besides a revision (the route answers 401 / 409 / 409)
+Refusal = Unauthenticated | SessionFinished | RevisionLimit
 
 
 class SQLiteLabelWriter:
@@ -197,6 +207,19 @@ class SQLiteLabelWriter:
             return outcome
         finally:
             self._lock.release()
+
+    async def save(self, write: LabelWrite) -> int | Refusal:
+        """The revision once the label is committed, or why it was refused: on the loop or through the thread."""
+        outcome = self.save_now(write)
+        if outcome is not None:
+            return outcome
+        write.loop = asyncio.get_running_loop()
+        write.future = write.loop.create_future()
+        self.submit(write)
+        try:
+            return await write.future
+        except Refusal as refusal:
+            return refusal
 
     def close(self) -> None:
         """Finish what is queued, stop the thread and close its connection."""
@@ -314,3 +337,182 @@ def sqlite_label_writer(engine: Engine) -> SQLiteLabelWriter | None:
     It stops when the engine is disposed or garbage-collected.
     """
     return _WRITERS.get(engine)
+
+
+_FINISHED_SQL = ", ".join(f"'{status}'" for status in FINISHED)
+#: PostgreSQL: one label, one statement (psycopg placeholders). ``who`` finds the participant
+#: by token hash and share-locks its row: a completion (an UPDATE of the status) waits for
+#: this label's COMMIT, and a label after a committed completion sees the new status. The
+#: upsert writes only a label that differs from the stored one and is under the cap; the
+#: event is appended from what it wrote (an INSERT in WITH always runs to completion). The
+#: SELECT gives the status, the new revision (NULL when nothing was written) and the row as
+#: this statement's snapshot saw it, which tells a repeat from the cap.
+POSTGRES_SAVE = f"""
+WITH who AS (
+    SELECT id, status FROM participants WHERE token_hash = %(token)s AND study_id = %(study)s FOR SHARE
+), saved AS (
+    INSERT INTO labels AS l (participant_id, clip, step, label, response_ms, revision, created_at, updated_at)
+    SELECT id, %(clip)s, %(step)s, %(label)s, %(ms)s, 1, %(now)s, %(now)s FROM who
+    WHERE status NOT IN ({_FINISHED_SQL})
+    ON CONFLICT (participant_id, clip, step) DO UPDATE
+        SET label = excluded.label, response_ms = excluded.response_ms, revision = l.revision + 1,
+            updated_at = excluded.updated_at
+        WHERE l.label <> excluded.label AND l.revision < %(max)s
+    RETURNING participant_id, revision
+), logged AS (
+    INSERT INTO label_events (participant_id, clip, step, label, response_ms, revision, created_at)
+    SELECT participant_id, %(clip)s, %(step)s, %(label)s, %(ms)s, revision, %(now)s FROM saved
+)
+SELECT who.status, (SELECT revision FROM saved), old.label, old.revision
+FROM who LEFT JOIN labels old ON old.participant_id = who.id AND old.clip = %(clip)s AND old.step = %(step)s
+"""
+#: statements one label may take before PostgresLabelWriter gives up (each retry follows a concurrent change)
+MAX_TRIES = 5
+
+
+def postgres_outcome(row: tuple | None, write: LabelWrite) -> int | Refusal | None:
+    """What one POSTGRES_SAVE row means: the revision, a refusal, or None (run it again).
+
+    None when nothing was written and the snapshot does not say why: another transaction
+    (the same participant's request on another worker) inserted or changed the row while
+    the statement ran. A repeat and the cap are answered from the snapshot, which is
+    consistent: nothing was written, so the request takes effect at the snapshot.
+    """
+    if row is None:
+        return Unauthenticated()
+    status, revision, stored_label, stored_revision = row
+    if status in FINISHED:
+        return SessionFinished()
+    if revision is not None:
+        return revision
+    if stored_label == write.label:
+        return stored_revision
+    if stored_revision is not None and stored_revision >= write.max_revisions:
+        return RevisionLimit(write.max_revisions)
+    return None
+
+
+class PostgresLabelWriter:
+    """Group commit for PostgreSQL on the event loop: one connection, one round trip and one COMMIT per group.
+
+    Labels that arrive while a group commits wait and form the next group (up to
+    MAX_GROUP). A group is BEGIN, one POSTGRES_SAVE per label and COMMIT, sent together in
+    psycopg's pipeline mode, so it costs one round trip and one WAL flush whatever its
+    size. Each request's future is resolved only after COMMIT has returned (acknowledged
+    = committed). If the group fails, each label is tried alone, so one failing label
+    fails only its own request; a storage fault reaches the request as psycopg's error
+    (StorageFaultMiddleware answers 503).
+
+    Why: through FastAPI and the ORM a label was five sequential round trips made from
+    the 4-thread pool (token, lock, write, event, COMMIT), 2.2 ms of worker CPU per
+    request, and 218-276 labels/s at p99 1.2-1.5 s with 2 workers on this machine.
+
+    The connection is made on first use by the loop that uses it; the app's lifespan
+    makes one writer per served loop and closes it (``close``) at shutdown.
+    """
+
+    def __init__(self, conninfo: str) -> None:
+        self._conninfo = conninfo
+        self._conn = None
+        self._queue: deque[LabelWrite] = deque()
+        self._task: asyncio.Task | None = None
+
+    @classmethod
+    def for_engine(cls, engine: Engine) -> PostgresLabelWriter | None:
+        """A writer for a ``postgresql+psycopg`` engine's database; None for any other."""
+        if engine.dialect.name != "postgresql" or engine.dialect.driver != "psycopg":
+            return None
+        return cls(engine.url.set(drivername="postgresql").render_as_string(hide_password=False))
+
+    async def save(self, write: LabelWrite) -> int | Refusal:
+        """The revision once the label's group has committed, or why it was refused.
+
+        Raises psycopg's error if it could not be saved. A cancelled request (client gone)
+        does not cancel its label: the group commits it anyway.
+        """
+        write.future = asyncio.get_running_loop().create_future()
+        self._queue.append(write)
+        if self._task is None:
+            self._task = asyncio.create_task(self._commit_queued())
+        return await write.future
+
+    async def close(self) -> None:
+        """Commit what is queued, then close the connection."""
+        if self._task is not None:
+            await asyncio.shield(self._task)
+        if self._conn is not None:
+            await self._conn.close()
+            self._conn = None
+
+    async def _commit_queued(self) -> None:
+        group: list[LabelWrite] = []
+        try:
+            while self._queue:
+                group = [self._queue.popleft() for _ in range(min(len(self._queue), MAX_GROUP))]
+                outcomes = await self._commit_group(group)
+                again = []
+                for write, outcome in zip(group, outcomes):
+                    write.tries += 1
+                    if outcome is None and write.tries < MAX_TRIES:
+                        again.append(write)
+                        continue
+                    if outcome is None:
+                        outcome = RuntimeError(f"label {write.clip}/{write.step} kept changing concurrently")
+                    _settle(write.future, outcome)
+                self._queue.extendleft(reversed(again))
+                group = []
+        except BaseException as e:  # cancelled at shutdown, or a bug: no request may wait for ever
+            for write in [*group, *self._queue]:
+                _settle(write.future, e if isinstance(e, Exception) else RuntimeError("the label writer stopped"))
+            self._queue.clear()
+            raise
+        finally:
+            self._task = None
+
+    async def _commit_group(self, group: list[LabelWrite]) -> list:
+        """Outcomes (see postgres_outcome) or exceptions, one per write."""
+        try:
+            return await self._transaction(group)
+        except Exception as e:
+            if len(group) == 1:
+                return [e]
+        outcomes = []
+        for write in group:
+            try:
+                outcomes.extend(await self._transaction([write]))
+            except Exception as e:
+                outcomes.append(e)
+        return outcomes
+
+    async def _transaction(self, group: list[LabelWrite]) -> list:
+        import psycopg
+
+        if self._conn is None:
+            # autocommit: the transaction block below sends BEGIN and COMMIT itself
+            self._conn = await psycopg.AsyncConnection.connect(self._conninfo, autocommit=True)
+        conn = self._conn
+        try:
+            async with conn.pipeline():
+                async with conn.transaction():  # its exit sends COMMIT and waits for every result
+                    cursors = [await conn.execute(POSTGRES_SAVE, _postgres_params(w)) for w in group]
+            rows = [await cursor.fetchone() for cursor in cursors]
+        except psycopg.Error:
+            if conn.broken or conn.closed:  # the next group connects again
+                self._conn = None
+            raise
+        return [postgres_outcome(row, w) for row, w in zip(rows, group)]
+
+
+def _postgres_params(w: LabelWrite) -> dict:
+    return {"token": w.token_hash, "study": w.study_id, "clip": w.clip, "step": w.step, "label": w.label,
+            "ms": w.response_ms, "max": w.max_revisions, "now": utcnow()}
+
+
+def _settle(future: asyncio.Future, outcome) -> None:
+    """Resolve a request's future with a revision or refusal (its result) or an error (raised)."""
+    if future.done():  # the request was cancelled (client gone); its label is committed anyway
+        return
+    if isinstance(outcome, Exception) and not isinstance(outcome, Refusal):
+        future.set_exception(outcome)
+    else:
+        future.set_result(outcome)

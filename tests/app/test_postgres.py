@@ -12,6 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 from threading import Barrier
 
 import httpx
+import psycopg
 import pytest
 import sqlalchemy as sa
 from alembic import command
@@ -20,12 +21,14 @@ from sqlalchemy.orm import Session
 import app.core.db
 from app.core.config import load_settings
 from app.core.db import alembic_config, make_engine, session_factory, upgrade_to_head
+from app.core.faults import RETRY_AFTER_S, STORAGE_FAULT_DETAIL
 from app.main import create_app
 from app.models import Label, LabelEvent, Participant, StudyMeta
-from app.services.labels import save_label
+from app.services.labels import (LabelWrite, PostgresLabelWriter, RevisionLimit, SessionFinished, Unauthenticated,
+                                 save_label)
 from pipeline.study import load_study
 from tests import pg
-from tests.app.utils.participants import ADMIN_TOKEN
+from tests.app.utils.participants import ADMIN_TOKEN, start_participant
 from tests.participants import run_crowd
 
 TABLES = {"study_meta", "participants", "labels", "label_events"}
@@ -176,3 +179,143 @@ def test_more_clients_than_connections_never_deadlock(database_url, media_root, 
         application.state.engine.dispose()
     assert [e for r in runs for e in r.errors] == []
     assert all(r.completed for r in runs) and len(runs) == 24
+
+
+# PostgresLabelWriter: the label fast path on PostgreSQL (one statement per label, group commit)
+
+on_postgres = pytest.mark.parametrize("database_url", [pytest.param("postgres", marks=pytest.mark.postgres)],
+                                      indirect=True)
+TOKEN_HASH = "t" * 64  # the participant_id fixture's
+
+
+def write(clip=0, step=0, label="good", response_ms=900, *, token=TOKEN_HASH, max_revisions=20) -> LabelWrite:
+    return LabelWrite(token, load_study().id, clip, step, label, response_ms, max_revisions)
+
+
+def run_writers(engine, n_writers: int, work):
+    """``asyncio.run(work(*writers))`` with ``n_writers`` writers on ``engine`` (as many server workers), closed after."""
+    async def main():
+        writers = [PostgresLabelWriter.for_engine(engine) for _ in range(n_writers)]
+        try:
+            return await work(*writers)
+        finally:
+            for w in writers:
+                await w.close()
+
+    return asyncio.run(main())
+
+
+@on_postgres
+def test_postgres_writer_keeps_every_rule_of_save_label(engine, participant_id):
+    """Repeat is a no-op, a change bumps the revision and logs an event, the cap refuses, unknown tokens
+    and finished sessions are refused: the rules of save_label and the FastAPI route."""
+    async def work(writer):
+        outcomes = [await writer.save(write(label=label, max_revisions=3)) for label in
+                    ("good", "good", "bad", "good", "bad", "bad")]
+        outcomes.append(await writer.save(write(token="u" * 64)))
+        with Session(engine) as db:
+            db.get(Participant, participant_id).status = "completed"
+            db.commit()
+        outcomes.append(await writer.save(write(clip=1)))
+        return outcomes
+
+    outcomes = run_writers(engine, 1, work)
+    assert outcomes[:4] == [1, 1, 2, 3]  # then "bad" twice: over the cap of 3
+    assert [type(o) for o in outcomes[4:]] == [RevisionLimit, RevisionLimit, Unauthenticated, SessionFinished]
+    [row] = rows_for(engine, participant_id, Label)
+    assert (row.label, row.revision) == ("good", 3)
+    assert [(e.label, e.revision) for e in rows_for(engine, participant_id, LabelEvent)] == [
+        ("good", 1), ("bad", 2), ("good", 3)]
+
+
+@on_postgres
+def test_concurrent_labels_are_committed_together_before_their_answers(engine, participant_id, monkeypatch):
+    """60 labels at once: fewer transactions than labels, and each label is in the database when its save returns."""
+    transactions = []
+    real = PostgresLabelWriter._transaction
+
+    async def counted(self, group):
+        transactions.append(len(group))
+        return await real(self, group)
+
+    monkeypatch.setattr(PostgresLabelWriter, "_transaction", counted)
+    actions = [(a.clip, a.step) for a in load_study().shown_actions()]
+    work = [(clip, step, label) for clip, step in actions for label in ("good", "bad", "good", "bad")]
+
+    async def one(writer, clip, step, label):
+        revision = await writer.save(write(clip, step, label))
+        with Session(engine) as db:  # committed: another connection sees it
+            stored = db.execute(sa.select(Label.revision).where(
+                Label.participant_id == participant_id, Label.clip == clip, Label.step == step)).scalar_one()
+        return revision, stored
+
+    results = run_writers(engine, 1, lambda writer: asyncio.gather(*(one(writer, *w) for w in work)))
+    assert all(stored >= revision for revision, stored in results)
+    assert sum(transactions) == len(work) and len(transactions) < len(work) / 4
+    events = rows_for(engine, participant_id, LabelEvent)
+    assert len(events) == len(work)  # every one alternates the label: 4 changes per action
+    assert sorted((r.clip, r.step, r.revision) for r in rows_for(engine, participant_id, Label)) == sorted(
+        (clip, step, 4) for clip, step in actions)
+
+
+@on_postgres
+def test_labels_racing_through_two_writers_keep_the_revision_history_exact(engine, participant_id):
+    """Two workers' writers change the same labels at once: revisions 1..n without gaps, one event each,
+    the row holds the last change; the same label sent twice at once is one row and one event."""
+    labels = ["good", "bad"] * 4
+
+    async def work(a, b):
+        await asyncio.gather(*((a if i % 2 else b).save(write(clip, 0, labels[i], 500 + i))
+                               for clip in range(4) for i in range(len(labels))))
+        return await asyncio.gather(a.save(write(0, 1)), b.save(write(0, 1)))
+
+    assert run_writers(engine, 2, work) == [1, 1]
+    rows = {(r.clip, r.step): r for r in rows_for(engine, participant_id, Label)}
+    events = rows_for(engine, participant_id, LabelEvent)
+    for (clip, step), row in rows.items():
+        history = [e for e in events if (e.clip, e.step) == (clip, step)]
+        assert [e.revision for e in history] == list(range(1, len(history) + 1))
+        assert (row.revision, row.label) == (len(history), history[-1].label)
+    assert len([e for e in events if (e.clip, e.step) == (0, 1)]) == 1
+
+
+@on_postgres
+def test_a_failing_label_fails_alone_and_a_cancelled_request_still_commits(engine, participant_id):
+    async def work(writer):
+        bad = write(0, 1, response_ms=2**40)  # beyond PostgreSQL's integer: that statement fails
+        results = await asyncio.gather(writer.save(write(0, 0)), writer.save(bad), writer.save(write(1, 0)),
+                                       return_exceptions=True)
+        gone = asyncio.ensure_future(writer.save(write(2, 0)))
+        await asyncio.sleep(0)
+        gone.cancel()  # the client left: its label is committed anyway
+        return results
+
+    first, failed, third = run_writers(engine, 1, work)
+    assert (first, third) == (1, 1) and isinstance(failed, psycopg.errors.NumericValueOutOfRange)
+    assert sorted((r.clip, r.step) for r in rows_for(engine, participant_id, Label)) == [(0, 0), (1, 0), (2, 0)]
+
+
+@on_postgres
+def test_label_puts_on_postgres_take_the_writer_and_a_full_disk_is_a_503(client, monkeypatch):
+    calls = []
+    real = PostgresLabelWriter._transaction
+
+    async def counted(self, group):
+        calls.append(len(group))
+        return await real(self, group)
+
+    monkeypatch.setattr(PostgresLabelWriter, "_transaction", counted)
+    session = start_participant(client)
+    first = client.put("/api/labels/0/0", json={"label": "good", "response_ms": 900}, headers=session["headers"])
+    assert first.json() == {"clip": 0, "step": 0, "label": "good", "revision": 1} and calls == [1]
+
+    async def disk_full(self, group):
+        raise psycopg.errors.DiskFull("could not extend file: No space left on device")
+
+    monkeypatch.setattr(PostgresLabelWriter, "_transaction", disk_full)
+    full = client.put("/api/labels/0/1", json={"label": "bad", "response_ms": 900}, headers=session["headers"])
+    assert full.status_code == 503 and full.headers["retry-after"] == str(RETRY_AFTER_S)
+    assert full.json() == {"detail": STORAGE_FAULT_DETAIL}
+    monkeypatch.setattr(PostgresLabelWriter, "_transaction", real)
+    labels = client.get("/api/session", headers=session["headers"]).json()["labels"]
+    assert [(lab["clip"], lab["step"]) for lab in labels] == [(0, 0)]

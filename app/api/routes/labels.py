@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
-
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
@@ -24,19 +22,23 @@ FINISHED_DETAIL = "this session is completed; its labels are final"
 
 
 class LabelRoute(APIRoute):
-    """The label PUT, answered without FastAPI's per-request machinery on a SQLite file.
+    """The label PUT, answered without FastAPI's per-request machinery (SQLite file, PostgreSQL with psycopg).
 
     FastAPI's request handler (Request object, exit stacks, dependency solving, pydantic
     validation, a threadpool hop) cost several times the database work of a label. This
     route handles the well-formed request by hand: ASCII-digit path parameters, a JSON
     body that LabelIn (strict) accepts, validated by pydantic from the raw bytes,
     then the same checks in the same order as ``put_label`` and the save through the
-    group-commit writer. Every other request (malformed, PostgreSQL) is replayed into
-    FastAPI's own handler, so errors and the OpenAPI schema are FastAPI's.
+    database's group-commit writer (SQLiteLabelWriter, or the PostgresLabelWriter the
+    lifespan started). Every other request (malformed, or no writer: an app served
+    without its lifespan) is replayed into FastAPI's own handler, so errors and the
+    OpenAPI schema are FastAPI's.
     """
 
     async def handle(self, scope, receive, send) -> None:
-        writer = sqlite_label_writer(scope["app"].state.engine) if scope["method"] == "PUT" else None
+        state = scope["app"].state
+        writer = ((sqlite_label_writer(state.engine) or state.postgres_label_writer)
+                  if scope["method"] == "PUT" else None)
         if writer is None:
             return await super().handle(scope, receive, send)
         body, interrupted = await read_body(receive)
@@ -46,23 +48,15 @@ class LabelRoute(APIRoute):
         if parsed is None:
             return await super().handle(scope, replay_receive(body, None, receive), send)
         clip, step, label, response_ms, token = parsed
-        rs: RunningStudy = scope["app"].state.running_study
+        rs: RunningStudy = state.running_study
         if (clip, step) not in rs.actions:
             return await send_json(send, 404, {"detail": f"clip {clip} has no step {step}"})
         if label == "not_sure" and not rs.study.allow_not_sure:
             return await send_json(send, 422, {"detail": "this study does not offer 'not_sure'"})
         if not token or len(token) > 128:
             return await send_json(send, 401, {"detail": UNAUTHENTICATED})
-        write = LabelWrite(token_hash(token), rs.study.id, clip, step, label, response_ms, rs.max_revisions)
-        revision = writer.save_now(write)
-        if revision is None:
-            write.loop = asyncio.get_running_loop()
-            write.future = write.loop.create_future()
-            writer.submit(write)
-            try:
-                revision = await write.future
-            except (Unauthenticated, SessionFinished) as e:
-                revision = e
+        revision = await writer.save(LabelWrite(token_hash(token), rs.study.id, clip, step, label, response_ms,
+                                                rs.max_revisions))
         if isinstance(revision, Unauthenticated):
             return await send_json(send, 401, {"detail": UNAUTHENTICATED})
         if isinstance(revision, SessionFinished):
