@@ -112,6 +112,8 @@ def client_share(base_url: str, concurrency: int, sessions: int, seed: int, pref
         "cpu_s": time.process_time() - cpu_started,
         "requests": sum(len(ms) for r in runs for ms in r.latencies_ms.values()) + sum(len(r.errors) for r in runs),
         "puts_ms": [ms for r in runs for ms in r.latencies_ms.get("label", [])],
+        "other_ms": {op: [ms for r in runs for ms in r.latencies_ms.get(op, [])]
+                     for op in sorted({op for r in runs for op in r.latencies_ms} - {"label"})},
         "acks_at": [t for r in runs for t in r.label_acks_at],
         "full_window": full_concurrency_window(runs, concurrency),
         "labels": sum(len(r.acknowledged) for r in runs),
@@ -139,13 +141,36 @@ def full_concurrency_window(runs, concurrency: int) -> tuple[float, float]:
     return (first, last) if first is not None and last is not None else (float("nan"), float("nan"))
 
 
+def postgres_cpu_seconds(data_dir: Path) -> float:
+    """User + system CPU time of a PostgreSQL server: its postmaster, the backends it has reaped, the live ones.
+
+    The postmaster's pid is the first line of ``postmaster.pid``; its children are the
+    backends (one per connection) and the background processes.
+    """
+    master = int((data_dir / "postmaster.pid").read_text().split()[0])
+    total = 0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            pid = int(stat.parent.name)
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError, ValueError):
+            continue  # the process ended while we looked
+        # fields[0] is field 3 of proc(5): ppid is field 4, utime/stime 14/15, cutime/cstime 16/17
+        if pid == master:
+            total += sum(int(x) for x in fields[11:15])
+        elif int(fields[1]) == master:
+            total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
+
+
 def measure_crowd(server: LiveServer, concurrency: int, rounds: int, seed: int, client_processes: int,
-                  pause_s: float = 0.0, keep_alive: bool = True) -> dict:
+                  pause_s: float = 0.0, keep_alive: bool = True, database_cpu=None) -> dict:
     """``concurrency`` participants at once, split over ``client_processes`` processes.
 
     The clients run in their own processes, apart from the server's: even the
     KeepAliveClient costs 0.1-0.3 ms CPU per request (httpx.AsyncClient ~2.6 ms, more
     than the server's ~1 ms), and the benchmark must not measure its own client.
+    ``database_cpu`` (PostgreSQL: seconds of CPU its server has used so far) adds its CPU per request.
     """
     k = min(client_processes, concurrency)
     shares = [concurrency // k + (i < concurrency % k) for i in range(k)]
@@ -153,12 +178,14 @@ def measure_crowd(server: LiveServer, concurrency: int, rounds: int, seed: int, 
         tag = f"BENCH{concurrency}{'P' if pause_s else 'C'}"
         pool.submit(time.sleep, 0).result()  # start the worker processes before the clock and CPU meter
         server_cpu_started = server.cpu_seconds()
+        database_cpu_started = database_cpu() if database_cpu else 0.0
         # paced participants arrive over one session length (see run_crowd's arrival_s)
         arrival_s = pause_s * N_ACTIONS
         futures = [pool.submit(client_share, server.url, share, share * rounds, seed + i, f"{tag}{i}P", pause_s,
                                keep_alive, arrival_s) for i, share in enumerate(shares)]
         parts = [f.result() for f in futures]
         server_cpu = server.cpu_seconds() - server_cpu_started
+        database_cpu_s = database_cpu() - database_cpu_started if database_cpu else float("nan")
     seconds = max(p["finished"] for p in parts) - min(p["started"] for p in parts)
     puts = [ms for p in parts for ms in p["puts_ms"]]
     labels = sum(p["labels"] for p in parts)
@@ -183,6 +210,9 @@ def measure_crowd(server: LiveServer, concurrency: int, rounds: int, seed: int, 
         "requests": sum(p["requests"] for p in parts),
         "server_cpu_ms": 1000.0 * server_cpu / max(sum(p["requests"] for p in parts), 1),
         "client_cpu_ms": 1000.0 * sum(p["cpu_s"] for p in parts) / max(sum(p["requests"] for p in parts), 1),
+        "database_cpu_ms": 1000.0 * database_cpu_s / max(sum(p["requests"] for p in parts), 1),
+        "other_ms": {op: [ms for p in parts for ms in p["other_ms"].get(op, [])]
+                     for op in sorted({op for p in parts for op in p["other_ms"]})},
         "load_average": os.getloadavg()[0],
         "errors": sum(p["errors"] for p in parts),
         "error_kinds": sorted({e for p in parts for e in p["error_kinds"]}),
@@ -214,8 +244,11 @@ def main(argv: list[str] | None = None) -> int:
                "ENVIRONMENT": "development", "SQLITE_SYNCHRONOUS": args.synchronous, **ONE_ADDRESS_CROWD}
         for name in ("DATABASE_URL", "MEDIA_DIR", "STUDY_FILE"):
             env[name] = ""
+        database_cpu = None
         if args.database == "postgres":
-            env["DATABASE_URL"] = stack.enter_context(ThrowawayPostgres(durable=True)).url
+            postgres = stack.enter_context(ThrowawayPostgres(durable=True))
+            env["DATABASE_URL"] = postgres.url
+            database_cpu = lambda: postgres_cpu_seconds(postgres.root / "data")  # noqa: E731
         with LiveServer(tmp_dir / "server.log", env, workers=args.workers) as server:
             print("                                          |        all run        |          steady           |"
                   "        |  CPU ms/request  |")
@@ -226,12 +259,17 @@ def main(argv: list[str] | None = None) -> int:
                 for pause_s in (pauses[mode] for mode in args.modes):
                     mode = f"paced {pause_s * 1000:.0f} ms" if pause_s else "closed loop"
                     f = measure_crowd(server, concurrency, args.rounds, args.seed, args.client_processes, pause_s,
-                                      keep_alive=args.client == "keep-alive")
+                                      keep_alive=args.client == "keep-alive", database_cpu=database_cpu)
                     print(f"{mode:<13} {f['concurrency']:>11} {f['sessions']:>8} {f['labels']:>6} | "
                           f"{f['labels_per_s']:>8.0f} {f['p50_ms']:>7.1f} {f['p99_ms']:>7.1f} | "
                           f"{f['steady_s']:>3.0f} {f['steady_labels_per_s']:>9.0f} {f['steady_p50_ms']:>6.1f} "
                           f"{f['steady_p99_ms']:>6.1f} | {f['errors']:>6} | {f['server_cpu_ms']:>6.2f} "
                           f"{f['client_cpu_ms']:>8.2f} | {f['load_average']:>8.1f}", flush=True)
+                others = "  ".join(f"{op} {np.percentile(ms, 50):.1f}/{np.percentile(ms, 99):.1f}"
+                                   for op, ms in f["other_ms"].items() if ms)
+                database = ("" if database_cpu is None
+                            else f"  PostgreSQL CPU {f['database_cpu_ms']:.2f} ms/request;")
+                print(f"             {database}  other requests p50/p99 ms (all run): {others}", flush=True)
                 if f["error_kinds"]:
                     print(f"             errors: {'; '.join(f['error_kinds'][:5])}", flush=True)
         if not args.no_render:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, HTTPException, Response
 from fastapi.routing import APIRoute
 from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, RunningStudyDep, SessionTokenHeader
 from app.api.asgi import read_body, replay_receive, send_json, token_and_content_type
@@ -13,8 +14,8 @@ from app.api.schemas import (CompleteOut, PlaybackFailureIn, PlaybackFailureOut,
 from app.core.db import SessionDep
 from app.services.labels import Unauthenticated
 from app.services.participants import (
-    PreviewForbidden, SessionConflict, complete_session, labels_of, mark_submitted, record_playback_failure,
-    sqlite_sessions, start_session,
+    PreviewForbidden, SessionConflict, complete_session, current_participant, labels_of, mark_submitted,
+    record_playback_failure, sqlite_sessions, start_session,
 )
 from app.services.limits import client_address, platform_id_key
 from app.services.study import RunningStudy
@@ -25,9 +26,11 @@ FAST_PATHS = frozenset({("create_session", "POST"), ("read_session", "GET"), ("c
 
 
 class SessionRoute(APIRoute):
-    """POST /api/sessions, GET /api/session and POST /api/complete on a SQLite file, answered
-    in plain SQL on the event loop (app.services.participants.SQLiteSessions). POST
-    /api/sessions passes the session start limits (app.services.limits) first, on every database.
+    """POST /api/sessions, GET /api/session and POST /api/complete answered without FastAPI's
+    per-request machinery: on a SQLite file in plain SQL on the event loop
+    (app.services.participants.SQLiteSessions); on PostgreSQL by the endpoints' own service
+    calls in one threadpool call on one Session. POST /api/sessions passes the session
+    start limits (app.services.limits) first, on every database.
 
     Through FastAPI these cost 1.5-3 ms of server CPU each (dependency solving, response
     validation, the ORM, threadpool hops that compete with the event loop for the GIL and
@@ -35,20 +38,31 @@ class SessionRoute(APIRoute):
     bodies and statuses the endpoints below give. Everything else (a body that fails
     validation, an over-long token header, a busy database, PostgreSQL) goes to FastAPI's
     own handler, so errors and the OpenAPI schema stay FastAPI's.
+
+    On PostgreSQL FastAPI's handler made three threadpool hops per request (the
+    dependencies, the endpoint, closing the Session), each waiting for one of the 4 threads
+    behind other requests' database round trips; here it is one.
     """
 
     async def handle(self, scope, receive, send) -> None:
         if self.name == "create_session" and scope["method"] == "POST":
             return await self._create(scope, receive, send)
-        sessions = sqlite_sessions(scope["app"].state.engine)
-        if sessions is None or (self.name, scope["method"]) not in FAST_PATHS:
+        state = scope["app"].state
+        sessions = sqlite_sessions(state.engine)
+        if (self.name, scope["method"]) not in FAST_PATHS or (sessions is None and not _on_postgres(state)):
             return await super().handle(scope, receive, send)
-        rs: RunningStudy = scope["app"].state.running_study
+        rs: RunningStudy = state.running_study
         token, content_type = token_and_content_type(scope)
         if token is not None and len(token) > 128:  # FastAPI's 422 for the header
             return await super().handle(scope, receive, send)
         try:
-            outcome = sessions.progress(rs, token) if self.name == "read_session" else sessions.complete(rs, token)
+            if sessions is None:
+                outcome = await run_in_threadpool(_progress_or_complete, state.sessionmaker, rs, token,
+                                                  self.name == "complete")
+            elif self.name == "read_session":
+                outcome = sessions.progress(rs, token)
+            else:
+                outcome = sessions.complete(rs, token)
         except Unauthenticated:
             return await send_json(send, 401, {"detail": UNAUTHENTICATED})
         except SessionConflict as e:
@@ -74,12 +88,17 @@ class SessionRoute(APIRoute):
         if wait:
             return await send_json(send, 429, {"detail": f"too many sessions started; retry in {wait} s"},
                                    headers=((b"retry-after", str(wait).encode()),))
-        sessions = sqlite_sessions(scope["app"].state.engine)
-        if sessions is None or request is None or (token is not None and len(token) > 128):
+        state = scope["app"].state
+        sessions = sqlite_sessions(state.engine)
+        if (request is None or (token is not None and len(token) > 128)
+                or (sessions is None and not _on_postgres(state))):
             return await super().handle(scope, replay_receive(body, None, receive), send)
-        rs: RunningStudy = scope["app"].state.running_study
+        rs: RunningStudy = state.running_study
         try:
-            outcome = sessions.start(rs, request.platform, request.platform_ids(), token)
+            if sessions is None:
+                outcome = await run_in_threadpool(_start_in_session, state.sessionmaker, rs, request, token)
+            else:
+                outcome = sessions.start(rs, request.platform, request.platform_ids(), token)
         except PreviewForbidden as e:
             return await send_json(send, 403, {"detail": str(e)})
         except SessionConflict as e:
@@ -90,6 +109,26 @@ class SessionRoute(APIRoute):
             return await super().handle(scope, replay_receive(body, None, receive), send)
         started, created = outcome
         await send_json(send, 201 if created else 200, started)
+
+
+def _on_postgres(state) -> bool:
+    return state.engine.dialect.name == "postgresql"
+
+
+def _start_in_session(sessionmaker, rs: RunningStudy, request: SessionCreate, token: str | None) -> tuple[dict, bool]:
+    with sessionmaker() as db:
+        return _start(db, rs, request, token)
+
+
+def _progress_or_complete(sessionmaker, rs: RunningStudy, token: str | None, complete_it: bool) -> dict:
+    """GET /api/session's body, or POST /api/complete's (``complete_it``), on a Session of its own."""
+    with sessionmaker() as db:
+        who = current_participant(db, rs, token)
+        if who is None:
+            raise Unauthenticated()
+        if complete_it:
+            return complete_session(db, rs, who)
+        return _progress(db, rs, who.id, who.pseudonym, who.status, who.clip_order)
 
 
 router = APIRouter(prefix="/api", tags=["sessions"], route_class=SessionRoute)
@@ -115,18 +154,24 @@ def create_session(body: SessionCreate, db: SessionDep, rs: RunningStudyDep, res
     the session's: its X-Session-Token, or the platform's full identity (same person and same
     assignment / Prolific session). Any other request for an existing participant is a 409."""
     try:
-        started = start_session(db, rs, body.platform, body.platform_ids(), x_session_token)
+        started, created = _start(db, rs, body, x_session_token)
     except PreviewForbidden as e:
         raise HTTPException(status_code=403, detail=str(e)) from None
     except SessionConflict as e:
         raise HTTPException(status_code=409, detail=str(e)) from None
     except ValueError as e:
         raise HTTPException(status_code=422, detail=str(e)) from None
-    if not started.created:
+    if not created:
         response.status_code = 200
+    return started
+
+
+def _start(db, rs: RunningStudy, body: SessionCreate, token: str | None) -> tuple[dict, bool]:
+    """(the SessionStarted body, created) of start_session: PreviewForbidden, SessionConflict or ValueError."""
+    started = start_session(db, rs, body.platform, body.platform_ids(), token)
     p = started.participant
     order = [int(c) for c in p.clip_order.split("-")]
-    return {**_progress(db, rs, p.id, p.pseudonym, p.status, order), "token": started.token}
+    return {**_progress(db, rs, p.id, p.pseudonym, p.status, order), "token": started.token}, started.created
 
 
 @router.get("/session", response_model=SessionOut, responses={401: {}})
