@@ -484,7 +484,12 @@ class PostgresLabelWriter:
                 outcomes.append(e)
         return outcomes
 
-    async def _transaction(self, group: list[LabelWrite]) -> list:
+    async def _transaction(self, group: list[LabelWrite], *, reconnect: bool = True) -> list:
+        """One group's outcomes from one transaction; on a new connection, once, if the old one has broken.
+
+        Running a group again is safe even if its COMMIT had gone through before the
+        connection broke: a label already stored is a repeat, answered with its revision.
+        """
         import psycopg
 
         if self._conn is None:
@@ -497,9 +502,12 @@ class PostgresLabelWriter:
                     cursors = [await conn.execute(POSTGRES_SAVE, _postgres_params(w)) for w in group]
             rows = [await cursor.fetchone() for cursor in cursors]
         except psycopg.Error:
-            if conn.broken or conn.closed:  # the next group connects again
-                self._conn = None
-            raise
+            if not (conn.broken or conn.closed):
+                raise
+            self._conn = None  # PostgreSQL restarted, or terminated this backend
+            if not reconnect:
+                raise
+            return await self._transaction(group, reconnect=False)
         return [postgres_outcome(row, w) for row, w in zip(rows, group)]
 
 

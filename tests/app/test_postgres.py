@@ -234,9 +234,9 @@ def test_concurrent_labels_are_committed_together_before_their_answers(engine, p
     transactions = []
     real = PostgresLabelWriter._transaction
 
-    async def counted(self, group):
+    async def counted(self, group, **kwargs):
         transactions.append(len(group))
-        return await real(self, group)
+        return await real(self, group, **kwargs)
 
     monkeypatch.setattr(PostgresLabelWriter, "_transaction", counted)
     actions = [(a.clip, a.step) for a in load_study().shown_actions()]
@@ -300,16 +300,16 @@ def test_label_puts_on_postgres_take_the_writer_and_a_full_disk_is_a_503(client,
     calls = []
     real = PostgresLabelWriter._transaction
 
-    async def counted(self, group):
+    async def counted(self, group, **kwargs):
         calls.append(len(group))
-        return await real(self, group)
+        return await real(self, group, **kwargs)
 
     monkeypatch.setattr(PostgresLabelWriter, "_transaction", counted)
     session = start_participant(client)
     first = client.put("/api/labels/0/0", json={"label": "good", "response_ms": 900}, headers=session["headers"])
     assert first.json() == {"clip": 0, "step": 0, "label": "good", "revision": 1} and calls == [1]
 
-    async def disk_full(self, group):
+    async def disk_full(self, group, **kwargs):
         raise psycopg.errors.DiskFull("could not extend file: No space left on device")
 
     monkeypatch.setattr(PostgresLabelWriter, "_transaction", disk_full)
@@ -319,3 +319,20 @@ def test_label_puts_on_postgres_take_the_writer_and_a_full_disk_is_a_503(client,
     monkeypatch.setattr(PostgresLabelWriter, "_transaction", real)
     labels = client.get("/api/session", headers=session["headers"]).json()["labels"]
     assert [(lab["clip"], lab["step"]) for lab in labels] == [(0, 0)]
+
+
+@on_postgres
+def test_the_writer_reconnects_when_its_connection_is_terminated(engine, participant_id):
+    """PostgreSQL restarting (or an admin terminating the backend) costs no request: the group runs on a new connection."""
+    async def work(writer):
+        first = await writer.save(write(0, 0))
+        terminated = writer._conn
+        with engine.connect() as admin:
+            admin.execute(sa.text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                                  "WHERE pid <> pg_backend_pid() AND datname = current_database()"))
+        outcomes = first, await writer.save(write(0, 1)), await writer.save(write(0, 0, "bad"))
+        assert terminated.closed and writer._conn is not terminated
+        return outcomes
+
+    assert run_writers(engine, 1, work) == (1, 1, 2)
+    assert len(rows_for(engine, participant_id, LabelEvent)) == 3
