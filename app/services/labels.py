@@ -138,6 +138,7 @@ class LabelWrite:
 
 #: what a writer's ``save`` returns besides a revision (the route answers 401 / 409 / 409)
 Refusal = Unauthenticated | SessionFinished | RevisionLimit
+REFUSALS = (Unauthenticated, SessionFinished, RevisionLimit)
 
 
 class SQLiteLabelWriter:
@@ -218,7 +219,7 @@ class SQLiteLabelWriter:
         self.submit(write)
         try:
             return await write.future
-        except Refusal as refusal:
+        except REFUSALS as refusal:
             return refusal
 
     def close(self) -> None:
@@ -520,7 +521,7 @@ def _settle(future: asyncio.Future, outcome) -> None:
     """Resolve a request's future with a revision or refusal (its result) or an error (raised)."""
     if future.done():  # the request was cancelled (client gone); its label is committed anyway
         return
-    if isinstance(outcome, Exception) and not isinstance(outcome, Refusal):
+    if isinstance(outcome, Exception) and not isinstance(outcome, REFUSALS):
         future.set_exception(outcome)
     else:
         future.set_result(outcome)

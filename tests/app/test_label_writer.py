@@ -105,6 +105,19 @@ def test_a_submitted_session_cannot_write_through_the_thread(app):
         assert db.execute(select(Label.label).where(Label.clip == 0, Label.step == 0)).scalar_one() == "good"
 
 
+def test_the_revision_cap_is_a_409_through_the_thread(app, queued):
+    """A label changed MAX_REVISIONS - 1 times refuses the next change with 409 (it was a 500 from the thread)."""
+    with TestClient(app) as client:
+        s = start_participant(client)
+        cap = app.state.running_study.max_revisions
+        for i in range(cap):
+            assert put(client, s, 0, 0, ("good", "bad")[i % 2]).json()["revision"] == i + 1
+        refused = put(client, s, 0, 0, ("good", "bad")[cap % 2])
+        assert refused.status_code == 409 and "the most allowed" in refused.json()["detail"]
+        assert len(queued) == cap + 1
+    with app.state.sessionmaker() as db:
+        assert db.execute(select(func.count()).select_from(LabelEvent)).scalar_one() == cap
+
 
 def test_the_write_ahead_log_is_checkpointed_while_serving(tmp_path, media_root, monkeypatch):
     """The fast paths never checkpoint on the event loop (wal_autocheckpoint=0), so only the
