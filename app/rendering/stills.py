@@ -163,12 +163,12 @@ def _inset(image, scene: sc.FetchGridScene) -> None:
     """Paste the overview of the whole robot, outlined, into ``image``'s top-left corner."""
     from PIL import Image
 
-    overview = overview_camera(scene)
-    scene.set_camera(overview)
+    original = scene.view
+    scene.set_camera(overview_camera(scene))
     try:
         whole = Image.fromarray(scene.render())
     finally:
-        scene.set_camera(scene.study.camera)
+        scene.set_camera(original)
     w, h = round(INSET_SCALE * scene.width), round(INSET_SCALE * scene.height)
     border = max(1, scene.height // 240)
     small = whole.resize((w, h), Image.Resampling.LANCZOS)
