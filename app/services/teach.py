@@ -16,7 +16,6 @@ statements, in plain sqlite3. On other databases :func:`answer` runs through the
 
 from __future__ import annotations
 
-import asyncio
 import json
 import threading
 from collections import OrderedDict
@@ -477,14 +476,8 @@ async def answer_on_sqlite(writer: SQLiteTeachWriter, rt: TeachRuntime, token: s
     ValueError (422) for a refused answer, with nothing written; a storage fault propagates (503)."""
     if not token or len(token) > 128:
         raise Unauthenticated()
-    write = TeachWrite(rt, token_hash(token), episode, step, answer_text, response_ms)
-    outcome = writer.save_now(write)
-    if outcome is None:
-        write.loop = asyncio.get_running_loop()
-        write.future = write.loop.create_future()
-        writer.submit(write)
-        outcome = await write.future  # an exception outcome is raised here
-    if isinstance(outcome, BaseException):
+    outcome = await writer.save(TeachWrite(rt, token_hash(token), episode, step, answer_text, response_ms))
+    if isinstance(outcome, BaseException):  # a refusal from the loop; a queued one other than 401 is raised by save
         raise outcome
     return outcome
 
