@@ -21,6 +21,7 @@ from pipeline.quality import (
     LABEL_CODES, ROLE_CODES, Agreement, QualityReport, QualityTable, krippendorff_alpha, quality_flags,
     reliability_matrix,
 )
+from pipeline.study import QualityRules
 
 #: seeded so the dashboard's CI does not move between refreshes of the same data
 ALPHA_SEED = 20260730
@@ -200,31 +201,36 @@ class CrowdQuality:
         rows = np.argsort(np.array(self.ids_, dtype=np.int64), kind="stable")
         return rows if include_debug else rows[~self.debug_[rows]]
 
+    def quality_inputs(self, rows: np.ndarray) -> dict:
+        """Copies of what :func:`report_of` needs for the participants ``rows`` (in that order), so that
+        it can run elsewhere (another thread or process) while these arrays keep changing."""
+        study = self._rs.study
+        shown = study.shown_actions()
+        return {
+            "labels": self.labels_[rows], "response_ms": self.response_ms_[rows],
+            "action_role": np.array([ROLE_CODES[a.role] for a in shown], dtype=np.int64),
+            "action_expected": np.array([1 if a.told_good else -1 for a in shown], dtype=np.int64),
+            "comprehension_attempts": self.attempts_[rows], "comprehension_passed": self.passed_[rows],
+            "time_on_task_s": self.time_on_task_s_[rows], "has_comprehension": study.checks.comprehension is not None,
+        }
+
     def table(self, rows: np.ndarray) -> QualityTable:
         """The QualityTable of the participants ``rows`` (in that order): what build_table gives from
         their export rows."""
-        labels = self.labels_[rows]
-        participant, action = np.nonzero(labels != UNANSWERED)
-        study = self._rs.study
-        shown = study.shown_actions()
-        return QualityTable(
-            participant=participant, action=action, label=labels[participant, action].astype(np.int64),
-            response_ms=self.response_ms_[rows][participant, action].astype(float),
-            action_role=np.array([ROLE_CODES[a.role] for a in shown], dtype=np.int64),
-            action_expected=np.array([1 if a.told_good else -1 for a in shown], dtype=np.int64),
-            comprehension_attempts=self.attempts_[rows], comprehension_passed=self.passed_[rows],
-            time_on_task_s=self.time_on_task_s_[rows], has_comprehension=study.checks.comprehension is not None)
+        return table_of(self.quality_inputs(rows))
 
     def report(self, rows: np.ndarray) -> QualityReport:
         """Every flag of the participants ``rows``, compared with one another."""
-        return quality_flags(self.table(rows), self._rs.study.checks.quality)
+        return report_of(self.quality_inputs(rows), self._rs.study.checks.quality)
+
+    def main_labels(self, rows: np.ndarray) -> np.ndarray:
+        """``(len(rows), n_analysed)`` int8: a copy of these participants' labels of the analysed actions."""
+        main = [j for j, a in enumerate(self._rs.study.shown_actions()) if a.role == "main"]
+        return self.labels_[rows][:, main]
 
     def reliability(self, rows: np.ndarray) -> np.ndarray:
         """``(len(rows), n_analysed)``: reliability_matrix of these participants over the analysed actions."""
-        main = [j for j, a in enumerate(self._rs.study.shown_actions()) if a.role == "main"]
-        labels = self.labels_[rows][:, main].astype(np.int64)
-        participant, action = np.nonzero(labels != UNANSWERED)
-        return reliability_matrix(participant, action, labels[participant, action], len(rows), len(main))
+        return reliability_of(self.main_labels(rows))
 
     def order_counts(self, rows: np.ndarray) -> np.ndarray:
         """Participants per viewing order of rs.clip_orders."""
@@ -243,16 +249,44 @@ def agreement_of(matrix: np.ndarray) -> Agreement:
     return krippendorff_alpha(matrix, seed=ALPHA_SEED, n_resamples=ALPHA_RESAMPLES)
 
 
-def agreement_in_a_child_process(matrix: np.ndarray, timeout_s: float = 600.0) -> Agreement | None:
-    """:func:`agreement_of` ``matrix``, computed in a spawned process at nice 19, so that its seconds
-    of CPU neither hold this process's GIL nor outrank the server; None if no child could be started
-    or it failed.
+def table_of(inputs: dict) -> QualityTable:
+    """The QualityTable of :meth:`CrowdQuality.quality_inputs`: one entry per answered shown action."""
+    labels = inputs["labels"]
+    participant, action = np.nonzero(labels != UNANSWERED)
+    return QualityTable(
+        participant=participant, action=action, label=labels[participant, action].astype(np.int64),
+        response_ms=inputs["response_ms"][participant, action].astype(float),
+        action_role=inputs["action_role"], action_expected=inputs["action_expected"],
+        comprehension_attempts=inputs["comprehension_attempts"], comprehension_passed=inputs["comprehension_passed"],
+        time_on_task_s=inputs["time_on_task_s"], has_comprehension=inputs["has_comprehension"])
+
+
+def report_of(inputs: dict, rules: QualityRules) -> QualityReport:
+    """:func:`pipeline.quality.quality_flags` of :meth:`CrowdQuality.quality_inputs` under ``rules``."""
+    return quality_flags(table_of(inputs), rules)
+
+
+def reliability_of(main_labels: np.ndarray) -> np.ndarray:
+    """reliability_matrix of :meth:`CrowdQuality.main_labels`."""
+    labels = main_labels.astype(np.int64)
+    participant, action = np.nonzero(labels != UNANSWERED)
+    return reliability_matrix(participant, action, labels[participant, action], *labels.shape)
+
+
+def agreement_of_labels(main_labels: np.ndarray) -> Agreement:
+    """:func:`agreement_of` the reliability matrix of :meth:`CrowdQuality.main_labels`."""
+    return agreement_of(reliability_of(main_labels))
+
+
+def in_a_child_process(function, *args, timeout_s: float = 600.0):
+    """``function(*args)`` computed in a spawned process at nice 19, so that its CPU neither holds this
+    process's GIL nor outranks the server; None if no child could be started or it failed.
 
     A process of its own (not a pool): if the server dies, the child finishes, fails to send, and exits.
     """
     context = multiprocessing.get_context("spawn")  # never fork a process that has threads
     receiver, sender = context.Pipe(duplex=False)
-    child = context.Process(target=_agreement_child, args=(sender, matrix), daemon=True, name="dashboard-agreement")
+    child = context.Process(target=_child, args=(sender, function, args), daemon=True, name="dashboard-figures")
     try:
         child.start()
     except (OSError, RuntimeError, AttributeError):  # no processes left, or a __main__ that cannot be re-imported
@@ -271,9 +305,9 @@ def agreement_in_a_child_process(matrix: np.ndarray, timeout_s: float = 600.0) -
             child.kill()
 
 
-def _agreement_child(sender, matrix: np.ndarray) -> None:
+def _child(sender, function, args: tuple) -> None:
     os.nice(19)
     try:
-        sender.send(agreement_of(matrix))
+        sender.send(function(*args))
     finally:
         sender.close()

@@ -38,7 +38,9 @@ from sqlalchemy.orm import Session, aliased
 from app.core.db import write_transaction
 from app.export import export_participant_rows
 from app.models import Label, LabelEvent, Participant
-from app.services.crowd_quality import CrowdQuality, agreement_in_a_child_process, agreement_of
+from app.services.crowd_quality import (
+    CrowdQuality, agreement_of, agreement_of_labels, in_a_child_process, report_of,
+)
 from app.services.overview import quality_page, status_lines, study_overview
 from app.services.study import RunningStudy
 from pipeline.quality import Agreement, QualityReport
@@ -97,6 +99,7 @@ class DashboardFigures:
         #: include_debug -> (key, Agreement, epoch s computed)
         self._agreements: dict[bool, tuple[tuple, Agreement, float]] = {}
         self._agreement_jobs: dict[bool, threading.Thread] = {}
+        self._report_jobs: dict[bool, threading.Thread] = {}
 
     def page(self, db, render, *, include_debug: bool, abandon_minutes: int) -> bytes:
         """The dashboard page, ``render(figures)``, reused while it is under FIGURES_MAX_AGE_S old.
@@ -176,18 +179,38 @@ class DashboardFigures:
         return {**self._overviews[key], **self._overviews[page_key]}
 
     def _report(self, include_debug: bool) -> tuple[np.ndarray, QualityReport]:
-        """The crowd's rows and flags, recomputed when the crowd changed: on every change up to
-        EXACT_QUALITY_ROWS participants, else at most every QUALITY_REFRESH_S (at 100,000 participants
-        one computation is a quarter of a second of CPU, in the process that serves the labels)."""
+        """The crowd's rows and flags, recomputed when the crowd changed: here on every change up to
+        EXACT_QUALITY_ROWS participants; for a larger crowd at most every QUALITY_REFRESH_S, in a child
+        process at nice 19 (at 100,000 participants one computation is a quarter of a second of CPU,
+        which in this process took the GIL from the label path and raised participants' p99), the
+        page showing the last flags meanwhile."""
         cached = self._reports.get(include_debug)
-        if cached is not None and cached[0] != self.crowd.version and self.crowd.n_rows > EXACT_QUALITY_ROWS \
-                and time.monotonic() - cached[1] < QUALITY_REFRESH_S:
-            return cached[2], cached[3]
-        if cached is None or cached[0] != self.crowd.version:
+        if cached is None or (cached[0] != self.crowd.version and self.crowd.n_rows <= EXACT_QUALITY_ROWS):
             rows = self.crowd.crowd(include_debug)
             cached = (self.crowd.version, time.monotonic(), rows, self.crowd.report(rows))
             self._reports[include_debug] = cached
+        elif cached[0] != self.crowd.version and time.monotonic() - cached[1] >= QUALITY_REFRESH_S:
+            job = self._report_jobs.get(include_debug)
+            if job is None or not job.is_alive():
+                self._report_jobs[include_debug] = self._start_report(include_debug)
         return cached[2], cached[3]
+
+    def _start_report(self, include_debug: bool) -> threading.Thread:
+        """A thread that has the crowd's flags computed in a child process, from copies taken now."""
+        version, taken_at = self.crowd.version, time.monotonic()
+        rows = self.crowd.crowd(include_debug)
+        inputs, rules = self.crowd.quality_inputs(rows), self._rs.study.checks.quality
+
+        def compute() -> None:
+            report = in_a_child_process(report_of, inputs, rules)
+            if report is None:  # no child process to be had: in this thread, then
+                report = report_of(inputs, rules)
+            with self._lock:
+                self._reports[include_debug] = (version, taken_at, rows, report)
+
+        job = threading.Thread(target=compute, name="dashboard-flags", daemon=True)
+        job.start()
+        return job
 
     def _agreement(self, rows, report: QualityReport, include_debug: bool) -> dict:
         """{"agreement": Agreement or None, "computed_at": epoch s or None, "current": bool} of the
@@ -209,12 +232,12 @@ class DashboardFigures:
         job = self._agreement_jobs.get(include_debug)
         due = last is None or time.time() - last[2] >= AGREEMENT_REFRESH_S
         if due and (job is None or not job.is_alive()):
-            matrix = self.crowd.reliability(kept)  # a copy: the thread never sees the arrays change
+            labels = self.crowd.main_labels(kept)  # a copy: the thread never sees the arrays change
 
             def compute() -> None:
-                result = agreement_in_a_child_process(matrix)
+                result = in_a_child_process(agreement_of_labels, labels)
                 if result is None:  # no child process to be had: here, then, at the same seed
-                    result = agreement_of(matrix)
+                    result = agreement_of_labels(labels)
                 with self._lock:
                     self._agreements[include_debug] = (key, result, time.time())
 

@@ -299,4 +299,26 @@ def test_a_large_crowds_flags_are_recomputed_at_most_every_quality_refresh_s(cli
         label_all(client, start_participant(client, **mturk_ids("QR2", "A2")), "good")  # straightlines: excluded
         assert dashboard.figures(db, include_debug=False, abandon_minutes=30, now=now)["overview"]["excluded"] == 0
         monkeypatch.setattr("app.services.dashboard.QUALITY_REFRESH_S", 0.0)
+        # due: this request still shows the last flags and has them recomputed in a child process
+        assert dashboard.figures(db, include_debug=False, abandon_minutes=30, now=now)["overview"]["excluded"] == 0
+        job = dashboard._report_jobs[False]
+        assert job.name == "dashboard-flags"
+        job.join(timeout=60)
+        assert not job.is_alive()
         assert dashboard.figures(db, include_debug=False, abandon_minutes=30, now=now)["overview"]["excluded"] == 1
+
+
+def test_a_report_from_a_child_process_equals_the_one_computed_here(client, app):
+    from app.services.crowd_quality import in_a_child_process, report_of
+
+    label_each(client, start_participant(client, **mturk_ids("QC1", "A1")), careful)
+    label_all(client, start_participant(client, **mturk_ids("QC2", "A2")), "good")
+    with app.state.sessionmaker() as db:
+        dashboard = app.state.dashboard
+        dashboard.figures(db, include_debug=False, abandon_minutes=30)
+        crowd = dashboard.crowd
+        inputs, rules = crowd.quality_inputs(crowd.crowd(False)), app.state.running_study.study.checks.quality
+    here, there = report_of(inputs, rules), in_a_child_process(report_of, inputs, rules)
+    assert there is not None and there.excluded.tolist() == here.excluded.tolist() == [False, True]
+    assert {k: v.tolist() for k, v in there.flags.items()} == {k: v.tolist() for k, v in here.flags.items()}
+    np.testing.assert_array_equal(there.median_response_ms, here.median_response_ms)
