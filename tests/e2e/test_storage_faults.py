@@ -43,16 +43,20 @@ def test_a_full_disk_answers_503_and_loses_no_acknowledged_label(tmp_path):
     statuses: set[int] = set()
     try:
         with LiveServer(tmp_path / "server.log", env) as server, httpx.Client(base_url=server.url, timeout=10) as http:
-            n, full_sessions = 0, 0
-            while len(refused) + full_sessions < 20 and n < 2000:
+            # once the disk is full a session start may be refused before any label is: the labels
+            # then go on as changes of the last session's answers, so labels meet the full disk too
+            n, tokens = 0, []
+            while len(refused) < 20 and n < 2000:
                 n += 1
                 started = http.post("/api/sessions", json={"platform": "link", "pid": f"FULL{n}", "consent": True})
                 statuses.add(started.status_code)
-                if started.status_code != 201:
+                if started.status_code == 201:
+                    tokens.append(started.json()["token"])
+                else:
                     assert started.status_code == 503, started.text
-                    full_sessions += 1
+                if not tokens:
                     continue
-                token = started.json()["token"]
+                token = tokens[-1]
                 for i, (clip, step) in enumerate(ACTIONS):
                     label = ("good", "bad")[(n + i) % 2]
                     r = http.put(f"/api/labels/{clip}/{step}", json={"label": label, "response_ms": 5},
