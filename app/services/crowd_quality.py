@@ -214,11 +214,6 @@ class CrowdQuality:
             "time_on_task_s": self.time_on_task_s_[rows], "has_comprehension": study.checks.comprehension is not None,
         }
 
-    def table(self, rows: np.ndarray) -> QualityTable:
-        """The QualityTable of the participants ``rows`` (in that order): what build_table gives from
-        their export rows."""
-        return table_of(self.quality_inputs(rows))
-
     def report(self, rows: np.ndarray) -> QualityReport:
         """Every flag of the participants ``rows``, compared with one another."""
         return report_of(self.quality_inputs(rows), self._rs.study.checks.quality)
