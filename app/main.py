@@ -32,6 +32,7 @@ from app.core.security import resolve_pseudonym_secret
 from app.services.dashboard import DashboardFigures
 from app.services.labels import PostgresLabelWriter
 from app.services.limits import SessionStartLimits
+from app.services.participants import PostgresSessions
 from app.study_media import StudyMedia, find_rendered, load_media_set
 from app.services.study import RunningStudy, record_study
 from app.rendering.atlas import MoveAtlas, find_atlas
@@ -84,6 +85,8 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     app.state.sessionmaker = sessionmaker
     #: PostgreSQL's label group commit, started by the lifespan on the serving event loop
     app.state.postgres_label_writer = None
+    #: PostgreSQL's session start / progress / completion in plain SQL, likewise
+    app.state.postgres_sessions = None
     app.state.running_study = running
     app.state.session_limits = SessionStartLimits.from_settings(settings)
     app.state.dashboard = DashboardFigures(running)
@@ -129,12 +132,15 @@ def _limit_worker_threads(n_threads: int):
         anyio.to_thread.current_default_thread_limiter().total_tokens = n_threads
         stop_watch = watch_master()  # a worker of `serve --workers N` ends with its master
         writer = app.state.postgres_label_writer = PostgresLabelWriter.for_engine(app.state.engine)
+        sessions = app.state.postgres_sessions = PostgresSessions.for_engine(app.state.engine)
         try:
             yield
         finally:
-            app.state.postgres_label_writer = None
+            app.state.postgres_label_writer = app.state.postgres_sessions = None
             if writer is not None:
                 await writer.close()
+            if sessions is not None:
+                await sessions.close()
             if stop_watch is not None:
                 stop_watch.set()
 

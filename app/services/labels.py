@@ -413,17 +413,15 @@ class PostgresLabelWriter:
     """
 
     def __init__(self, conninfo: str) -> None:
-        self._conninfo = conninfo
-        self._conn = None
+        self._connection = PostgresConnection(conninfo)
         self._queue: deque[LabelWrite] = deque()
         self._task: asyncio.Task | None = None
 
     @classmethod
     def for_engine(cls, engine: Engine) -> PostgresLabelWriter | None:
         """A writer for a ``postgresql+psycopg`` engine's database; None for any other."""
-        if engine.dialect.name != "postgresql" or engine.dialect.driver != "psycopg":
-            return None
-        return cls(engine.url.set(drivername="postgresql").render_as_string(hide_password=False))
+        conninfo = postgres_conninfo(engine)
+        return None if conninfo is None else cls(conninfo)
 
     async def save(self, write: LabelWrite) -> int | Refusal:
         """The revision once the label's group has committed, or why it was refused.
@@ -441,9 +439,7 @@ class PostgresLabelWriter:
         """Commit what is queued, then close the connection."""
         if self._task is not None:
             await asyncio.shield(self._task)
-        if self._conn is not None:
-            await self._conn.close()
-            self._conn = None
+        await self._connection.close()
 
     async def _commit_queued(self) -> None:
         group: list[LabelWrite] = []
@@ -485,31 +481,69 @@ class PostgresLabelWriter:
                 outcomes.append(e)
         return outcomes
 
-    async def _transaction(self, group: list[LabelWrite], *, reconnect: bool = True) -> list:
-        """One group's outcomes from one transaction; on a new connection, once, if the old one has broken.
+    async def _transaction(self, group: list[LabelWrite]) -> list:
+        """One group's outcomes from one transaction (PostgresConnection.run: on a new connection, once,
+        if the old one has broken).
 
         Running a group again is safe even if its COMMIT had gone through before the
         connection broke: a label already stored is a repeat, answered with its revision.
         """
-        import psycopg
 
-        if self._conn is None:
-            # autocommit: the transaction block below sends BEGIN and COMMIT itself
-            self._conn = await psycopg.AsyncConnection.connect(self._conninfo, autocommit=True)
-        conn = self._conn
-        try:
+        async def work(conn) -> list:
             async with conn.pipeline():
                 async with conn.transaction():  # its exit sends COMMIT and waits for every result
                     cursors = [await conn.execute(POSTGRES_SAVE, _postgres_params(w)) for w in group]
-            rows = [await cursor.fetchone() for cursor in cursors]
-        except psycopg.Error:
-            if not (conn.broken or conn.closed):
-                raise
-            self._conn = None  # PostgreSQL restarted, or terminated this backend
-            if not reconnect:
-                raise
-            return await self._transaction(group, reconnect=False)
+            return [await cursor.fetchone() for cursor in cursors]
+
+        rows = await self._connection.run(work)
         return [postgres_outcome(row, w) for row, w in zip(rows, group)]
+
+
+def postgres_conninfo(engine: Engine) -> str | None:
+    """psycopg's connection string for a ``postgresql+psycopg`` engine's database; None for any other."""
+    if engine.dialect.name != "postgresql" or engine.dialect.driver != "psycopg":
+        return None
+    return engine.url.set(drivername="postgresql").render_as_string(hide_password=False)
+
+
+class PostgresConnection:
+    """One psycopg async connection in autocommit mode, made on first use by the loop that uses it,
+    used by one transaction at a time (``run``), and replaced once when PostgreSQL has broken it.
+
+    Why: the label writer and the session path run their own BEGIN ... COMMIT on the event
+    loop; SQLAlchemy's pool, with its pre-ping round trip per checkout, is for the threads.
+    """
+
+    def __init__(self, conninfo: str) -> None:
+        self._conninfo = conninfo
+        self._conn = None
+        self._lock = asyncio.Lock()
+
+    async def run(self, work):
+        """``await work(conn)`` alone on the connection; once more on a new one if the old one broke.
+
+        ``work`` must be safe to run again after a COMMIT whose answer was lost.
+        Raises psycopg's error otherwise (a storage fault: StorageFaultMiddleware answers 503).
+        """
+        import psycopg
+
+        async with self._lock:
+            for attempt in range(2):
+                if self._conn is None:
+                    self._conn = await psycopg.AsyncConnection.connect(self._conninfo, autocommit=True)
+                conn = self._conn
+                try:
+                    return await work(conn)
+                except psycopg.Error:
+                    if not (conn.broken or conn.closed) or attempt:
+                        raise
+                    self._conn = None  # PostgreSQL restarted, or terminated this backend
+
+    async def close(self) -> None:
+        async with self._lock:
+            if self._conn is not None:
+                await self._conn.close()
+                self._conn = None
 
 
 def _postgres_params(w: LabelWrite) -> dict:

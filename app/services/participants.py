@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session
 from app.core.db import PerSQLiteFile, open_sqlite_connection, rollback, write_lock, write_transaction
 from app.core.security import check_submit_url, completion_code, new_session_token, pseudonym, token_hash
 from app.models import FINISHED, Label, Participant, PlaybackFailure, utcnow
-from app.services.labels import Unauthenticated
+from app.services.labels import PostgresConnection, Unauthenticated, postgres_conninfo
 from app.services.quality import session_outcome
 from app.services.study import RunningStudy
 
@@ -313,6 +313,37 @@ def as_utc(t: datetime) -> datetime:
     return t.replace(tzinfo=timezone.utc) if t.tzinfo is None else t.astimezone(timezone.utc)
 
 
+def label_dicts(rows) -> list[dict]:
+    """(clip, step, label, response_ms, revision) rows as the progress bodies' label dicts."""
+    return [{"clip": c, "step": s, "label": lab, "response_ms": ms, "revision": rev} for c, s, lab, ms, rev in rows]
+
+
+def progress_body(rs: RunningStudy, name: str, status: str, order_text: str, labels: list[dict]) -> dict:
+    """The SessionOut body (keys in its field order) of a participant with stored clip order ``order_text``."""
+    order = [int(c) for c in order_text.split("-")]
+    return {"participant": name, "status": status, "clip_order": order, "labels": labels,
+            "next": rs.next_action(order, {(lab["clip"], lab["step"]) for lab in labels})}
+
+
+def completion_of(rs: RunningStudy, platform: str, name: str, status: str, code: str | None, outcome: str | None,
+                  attempts: int, passed: bool, created_at: datetime, labels: list[dict],
+                  now: datetime) -> tuple[str | None, str, str | None]:
+    """(completion code, status, outcome) of a session after POST /api/complete, as complete_session decides.
+
+    A screened-out session keeps what it has (its code came with the last comprehension
+    answer). Otherwise SessionConflict while an action has no label; then the outcome
+    (kept if already decided), the code (kept if already given) and "completed" for a
+    started session. The SQL paths write what changed.
+    """
+    if outcome == "screened_out":
+        return code, status, outcome
+    check_all_labelled(rs, len(labels))
+    outcome = outcome or session_outcome(rs, labels, attempts, bool(passed), seconds_since(created_at, now))
+    if code is None:
+        code = completion_code_of(rs, platform, name, outcome)
+    return code, "completed" if status == "started" else status, outcome
+
+
 #: SQLiteSessions' plain-DBAPI statements (qmark style, sqlite3)
 _SQLITE_BY_TOKEN = ("SELECT id, pseudonym, platform, status, clip_order, completion_code, raw_ids FROM participants "
                     "WHERE token_hash = ? AND study_id = ?")
@@ -419,20 +450,16 @@ class SQLiteSessions:
             participant_id, name, platform, status, _order, code, raw_ids = self._participant(conn, rs, token)
             attempts, passed, outcome, created_at = conn.execute(_SQLITE_CHECKS, (participant_id,)).fetchone()
             if outcome != "screened_out":
-                labels = [{"clip": c, "step": s, "label": lab, "response_ms": ms, "revision": rev}
-                          for c, s, lab, ms, rev in conn.execute(_SQLITE_LABELS, (participant_id,))]
-                check_all_labelled(rs, len(labels))
+                labels = label_dicts(conn.execute(_SQLITE_LABELS, (participant_id,)))
                 now = utcnow()
-                outcome = outcome or session_outcome(rs, labels, attempts, bool(passed),
-                                                     seconds_since(self._read_timestamp(created_at), now))
-                new_code = code if code is not None else completion_code_of(rs, platform, name, outcome)
+                new_code, new_status, outcome = completion_of(rs, platform, name, status, code, outcome, attempts,
+                                                              passed, self._read_timestamp(created_at), labels, now)
                 if status == "started":
-                    conn.execute(_SQLITE_COMPLETE, (new_code, "completed", self._timestamp(now), outcome,
+                    conn.execute(_SQLITE_COMPLETE, (new_code, new_status, self._timestamp(now), outcome,
                                                     participant_id))
-                    status = "completed"
                 elif new_code != code:
                     conn.execute(_SQLITE_SET_CODE, (new_code, participant_id))
-                code = new_code
+                code, status = new_code, new_status
             return {"completion_code": code, "status": status, "outcome": outcome,
                     "submit": submit_instructions(rs, platform, self._load_json(raw_ids), code, outcome)}
 
@@ -450,12 +477,9 @@ class SQLiteSessions:
     @staticmethod
     def _progress(conn: sqlite3.Connection, rs: RunningStudy, participant_id: int, name: str, status: str,
                   order_text: str) -> dict:
-        """The SessionOut body (keys in its field order), as the ORM path's labels_of + next_action give it."""
-        labels = [{"clip": c, "step": s, "label": lab, "response_ms": ms, "revision": rev}
-                  for c, s, lab, ms, rev in conn.execute(_SQLITE_LABELS, (participant_id,))]
-        order = [int(c) for c in order_text.split("-")]
-        return {"participant": name, "status": status, "clip_order": order, "labels": labels,
-                "next": rs.next_action(order, {(lab["clip"], lab["step"]) for lab in labels})}
+        """The SessionOut body, as the ORM path's labels_of + next_action give it."""
+        return progress_body(rs, name, status, order_text,
+                             label_dicts(conn.execute(_SQLITE_LABELS, (participant_id,))))
 
     def _write(self, work):
         """``work(conn)`` in one BEGIN IMMEDIATE ... COMMIT under the writer lock; None if that would wait.
@@ -502,6 +526,161 @@ def sqlite_sessions(engine: Engine) -> SQLiteSessions | None:
     Its connection closes when the engine is disposed or garbage-collected.
     """
     return _SQLITE_SESSIONS.get(engine)
+
+
+def _psycopg(sql: str) -> str:
+    """A SQLiteSessions statement with psycopg's placeholders: the same SQL on both databases where it can be."""
+    return sql.replace("?", "%s")
+
+
+#: PostgresSessions' statements: SQLiteSessions' own where PostgreSQL reads them the same, and
+#: a row lock where SQLite's BEGIN IMMEDIATE already excludes every other writer
+#: the participant of this identity, locked, or a new one: (id, created, platform, status, clip_order, raw_ids,
+#: token_hash); no row when another worker inserted it concurrently (then this runs again and finds it).
+#: One statement, and no id drawn from the sequence for a resume: clip orders cycle by id (RunningStudy.order_for).
+_POSTGRES_FIND_OR_INSERT = """
+WITH found AS (
+    SELECT id, platform, status, clip_order, raw_ids, token_hash FROM participants
+    WHERE study_id = %(study)s AND pseudonym = %(pseudonym)s FOR UPDATE
+), inserted AS (
+    INSERT INTO participants (study_id, study_digest, pseudonym, platform, token_hash, clip_order, status, raw_ids,
+                              created_at)
+    SELECT %(study)s, %(digest)s, %(pseudonym)s, %(platform)s, %(token_hash)s, '', 'started', %(raw_ids)s, %(now)s
+    WHERE NOT EXISTS (SELECT FROM found)
+    ON CONFLICT (study_id, pseudonym) DO NOTHING
+    RETURNING id
+)
+SELECT id, true, NULL, 'started', NULL, NULL, NULL FROM inserted
+UNION ALL
+SELECT id, false, platform, status, clip_order, raw_ids, token_hash FROM found
+"""
+_POSTGRES_SET_ORDER = _psycopg(_SQLITE_SET_ORDER)
+_POSTGRES_SET_TOKEN = _psycopg(_SQLITE_SET_TOKEN)
+_POSTGRES_SET_TOKEN_AND_IDS = _psycopg(_SQLITE_SET_TOKEN_AND_IDS)
+_POSTGRES_LABELS = _psycopg(_SQLITE_LABELS)
+#: the completing participant, locked: the labels' statements share-lock it (labels.POSTGRES_SAVE), so this
+#: waits for every label group holding it to commit, and the labels read next include them all
+_POSTGRES_COMPLETING = ("SELECT id, pseudonym, platform, status, completion_code, raw_ids, comprehension_attempts, "
+                        "comprehension_passed, outcome, created_at FROM participants "
+                        "WHERE token_hash = %s AND study_id = %s FOR UPDATE")
+_POSTGRES_FINISH = ("UPDATE participants SET completion_code = %s, status = %s, outcome = %s, "
+                    "completed_at = COALESCE(completed_at, %s) WHERE id = %s")
+#: GET /api/session in one statement (one snapshot): the participant and its labels, if any
+_POSTGRES_PROGRESS = ("SELECT p.pseudonym, p.status, p.clip_order, l.clip, l.step, l.label, l.response_ms, "
+                      "l.revision FROM participants p LEFT JOIN labels l ON l.participant_id = p.id "
+                      "WHERE p.token_hash = %s AND p.study_id = %s ORDER BY l.clip, l.step")
+
+
+class PostgresSessions:
+    """start_session, the progress read and complete_session in plain SQL on PostgreSQL, on the event loop.
+
+    The same business rules as the ORM path and SQLiteSessions (session_request,
+    resumed_raw_ids, completion_of, progress_body), the same statements where the
+    dialects allow, on one psycopg async connection per worker (labels.PostgresConnection:
+    one transaction at a time, replaced once if PostgreSQL broke it). Each request is one
+    transaction of two round trips (pipeline mode); GET /api/session is one statement.
+
+    Why: through the ORM in a worker thread a session start or completion was about
+    seven round trips, each a GIL hand-off between the thread and the event loop; a
+    profile of 2 workers at 200 participants put 35 % of the workers' samples there.
+    """
+
+    def __init__(self, conninfo: str) -> None:
+        self._connection = PostgresConnection(conninfo)
+
+    @classmethod
+    def for_engine(cls, engine: Engine) -> PostgresSessions | None:
+        """The session path of a ``postgresql+psycopg`` engine's database; None for any other."""
+        conninfo = postgres_conninfo(engine)
+        return None if conninfo is None else cls(conninfo)
+
+    async def start(self, rs: RunningStudy, platform: str, ids: dict,
+                    presented_token: str | None = None) -> tuple[dict, bool]:
+        """(SessionStarted body, created), as start_session + the progress read give them.
+
+        Raises PreviewForbidden, SessionConflict and ValueError as start_session does.
+        """
+        from psycopg.types.json import Json
+
+        request = session_request(rs, platform, ids, presented_token)
+
+        async def work(conn) -> tuple[dict, bool]:
+            params = {"study": rs.study.id, "digest": rs.digest, "pseudonym": request.pseudonym, "platform": platform,
+                      "token_hash": request.token_hash, "raw_ids": Json(request.raw_ids), "now": utcnow()}
+            async with conn.pipeline(), conn.transaction():
+                for _attempt in range(2):
+                    row = await (await conn.execute(_POSTGRES_FIND_OR_INSERT, params)).fetchone()
+                    if row is not None:
+                        break
+                else:
+                    raise SessionConflict("this participant is being created by another request; try again")
+                participant_id, inserted, stored_platform, status, order, raw_ids, stored_token_hash = row
+                if inserted:
+                    order = clip_order_text(rs, participant_id)
+                    await conn.execute(_POSTGRES_SET_ORDER, (order, participant_id))
+                    return {**progress_body(rs, request.pseudonym, "started", order, []),
+                            "token": request.token}, True
+                if stored_token_hash == request.token_hash:
+                    # this request's own start, committed before the connection broke (PostgresConnection.run's retry)
+                    created = True
+                else:
+                    created = False
+                    resumed = resumed_raw_ids(status, stored_platform, raw_ids, stored_token_hash, request)
+                    if resumed is None:
+                        await conn.execute(_POSTGRES_SET_TOKEN, (request.token_hash, participant_id))
+                    else:
+                        await conn.execute(_POSTGRES_SET_TOKEN_AND_IDS,
+                                           (request.token_hash, Json(resumed), participant_id))
+                labels = await conn.execute(_POSTGRES_LABELS, (participant_id,))
+                body = progress_body(rs, request.pseudonym, status, order, label_dicts(await labels.fetchall()))
+                return {**body, "token": request.token}, created
+
+        return await self._connection.run(work)
+
+    async def progress(self, rs: RunningStudy, token: str | None) -> dict:
+        """The GET /api/session body; Unauthenticated without a participant."""
+        if not token or len(token) > 128:
+            raise Unauthenticated()
+
+        async def work(conn) -> list[tuple]:
+            return await (await conn.execute(_POSTGRES_PROGRESS, (token_hash(token), rs.study.id))).fetchall()
+
+        rows = await self._connection.run(work)
+        if not rows:
+            raise Unauthenticated()
+        name, status, order = rows[0][:3]
+        return progress_body(rs, name, status, order, label_dicts(r[3:] for r in rows if r[3] is not None))
+
+    async def complete(self, rs: RunningStudy, token: str | None) -> dict:
+        """The POST /api/complete body, as complete_session gives it.
+
+        Raises Unauthenticated without a participant, SessionConflict while labels are missing.
+        """
+        if not token or len(token) > 128:
+            raise Unauthenticated()
+
+        async def work(conn) -> dict:
+            async with conn.pipeline(), conn.transaction():
+                row = await (await conn.execute(_POSTGRES_COMPLETING, (token_hash(token), rs.study.id))).fetchone()
+                if row is None:
+                    raise Unauthenticated()
+                participant_id, name, platform, status, code, raw_ids, attempts, passed, outcome, created_at = row
+                labels = []
+                if outcome != "screened_out":
+                    labels = label_dicts(await (await conn.execute(_POSTGRES_LABELS, (participant_id,))).fetchall())
+                now = utcnow()
+                done = completion_of(rs, platform, name, status, code, outcome, attempts, passed, created_at,
+                                     labels, now)
+                if done != (code, status, outcome):
+                    await conn.execute(_POSTGRES_FINISH, (*done, now, participant_id))
+            code, status, outcome = done
+            return {"completion_code": code, "status": status, "outcome": outcome,
+                    "submit": submit_instructions(rs, platform, raw_ids, code, outcome)}
+
+        return await self._connection.run(work)
+
+    async def close(self) -> None:
+        await self._connection.close()
 
 
 def has_taken_part(db: Session, rs: RunningStudy, platform: str, ids: dict) -> bool:

@@ -326,12 +326,12 @@ def test_the_writer_reconnects_when_its_connection_is_terminated(engine, partici
     """PostgreSQL restarting (or an admin terminating the backend) costs no request: the group runs on a new connection."""
     async def work(writer):
         first = await writer.save(write(0, 0))
-        terminated = writer._conn
+        terminated = writer._connection._conn
         with engine.connect() as admin:
             admin.execute(sa.text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
                                   "WHERE pid <> pg_backend_pid() AND datname = current_database()"))
         outcomes = first, await writer.save(write(0, 1)), await writer.save(write(0, 0, "bad"))
-        assert terminated.closed and writer._conn is not terminated
+        assert terminated.closed and writer._connection._conn is not terminated
         return outcomes
 
     assert run_writers(engine, 1, work) == (1, 1, 2)

@@ -27,21 +27,18 @@ FAST_PATHS = frozenset({("create_session", "POST"), ("read_session", "GET"), ("c
 
 class SessionRoute(APIRoute):
     """POST /api/sessions, GET /api/session and POST /api/complete answered without FastAPI's
-    per-request machinery: on a SQLite file in plain SQL on the event loop
-    (app.services.participants.SQLiteSessions); on PostgreSQL by the endpoints' own service
-    calls in one threadpool call on one Session. POST /api/sessions passes the session
+    per-request machinery, in plain SQL on the event loop: on a SQLite file by
+    app.services.participants.SQLiteSessions, on PostgreSQL by PostgresSessions (which the
+    lifespan starts; an app served without its lifespan runs the endpoints' own service
+    calls in one threadpool call on one Session). POST /api/sessions passes the session
     start limits (app.services.limits) first, on every database.
 
     Through FastAPI these cost 1.5-3 ms of server CPU each (dependency solving, response
     validation, the ORM, threadpool hops that compete with the event loop for the GIL and
     delay the label PUTs). This route answers a well-formed request itself with the
     bodies and statuses the endpoints below give. Everything else (a body that fails
-    validation, an over-long token header, a busy database, PostgreSQL) goes to FastAPI's
+    validation, an over-long token header, a busy SQLite database) goes to FastAPI's
     own handler, so errors and the OpenAPI schema stay FastAPI's.
-
-    On PostgreSQL FastAPI's handler made three threadpool hops per request (the
-    dependencies, the endpoint, closing the Session), each waiting for one of the 4 threads
-    behind other requests' database round trips; here it is one.
     """
 
     async def handle(self, scope, receive, send) -> None:
@@ -49,14 +46,19 @@ class SessionRoute(APIRoute):
             return await self._create(scope, receive, send)
         state = scope["app"].state
         sessions = sqlite_sessions(state.engine)
-        if (self.name, scope["method"]) not in FAST_PATHS or (sessions is None and not _on_postgres(state)):
+        postgres = state.postgres_sessions
+        if (self.name, scope["method"]) not in FAST_PATHS or (sessions is None and postgres is None
+                                                               and not _on_postgres(state)):
             return await super().handle(scope, receive, send)
         rs: RunningStudy = state.running_study
         token, content_type = token_and_content_type(scope)
         if token is not None and len(token) > 128:  # FastAPI's 422 for the header
             return await super().handle(scope, receive, send)
         try:
-            if sessions is None:
+            if postgres is not None:
+                outcome = await (postgres.complete(rs, token) if self.name == "complete"
+                                 else postgres.progress(rs, token))
+            elif sessions is None:
                 outcome = await run_in_threadpool(_progress_or_complete, state.sessionmaker, rs, token,
                                                   self.name == "complete")
             elif self.name == "read_session":
@@ -90,12 +92,15 @@ class SessionRoute(APIRoute):
                                    headers=((b"retry-after", str(wait).encode()),))
         state = scope["app"].state
         sessions = sqlite_sessions(state.engine)
+        postgres = state.postgres_sessions
         if (request is None or (token is not None and len(token) > 128)
-                or (sessions is None and not _on_postgres(state))):
+                or (sessions is None and postgres is None and not _on_postgres(state))):
             return await super().handle(scope, replay_receive(body, None, receive), send)
         rs: RunningStudy = state.running_study
         try:
-            if sessions is None:
+            if postgres is not None:
+                outcome = await postgres.start(rs, request.platform, request.platform_ids(), token)
+            elif sessions is None:
                 outcome = await run_in_threadpool(_start_in_session, state.sessionmaker, rs, request, token)
             else:
                 outcome = sessions.start(rs, request.platform, request.platform_ids(), token)

@@ -1,0 +1,186 @@
+"""PostgreSQL's plain-SQL session path (app.services.participants.PostgresSessions), where it differs
+from the ORM path and SQLite's: several workers, row locks, its own connection.
+
+The rules themselves (proof of possession, completion, freezing) are tested on both databases by
+the API tests under tests/app, which on PostgreSQL take this path through the app's lifespan.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+import sqlalchemy as sa
+from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session
+
+from app.core.security import token_hash
+from app.models import Label, LabelEvent, Participant
+from app.services.labels import LabelWrite, PostgresLabelWriter, SessionFinished
+from app.services.participants import (STARTED_ELSEWHERE, PostgresSessions, SessionConflict, complete_session,
+                                       current_participant, start_session)
+from tests.app.utils.participants import every_action, label_all, mturk_ids, start_participant
+
+on_postgres = pytest.mark.parametrize("database_url", [pytest.param("postgres", marks=pytest.mark.postgres)],
+                                      indirect=True)
+
+
+def run_workers(app, n_workers: int, work):
+    """``asyncio.run(work(*sessions))`` with ``n_workers`` PostgresSessions on the app's database (as many
+    server workers, each with its own connection), closed after."""
+    async def main():
+        workers = [PostgresSessions.for_engine(app.state.engine) for _ in range(n_workers)]
+        try:
+            return await work(*workers)
+        finally:
+            for w in workers:
+                await w.close()
+
+    return asyncio.run(main())
+
+
+def participants(app) -> list[Participant]:
+    with Session(app.state.engine) as db:
+        return db.execute(sa.select(Participant).order_by(Participant.id)).scalars().all()
+
+
+@on_postgres
+def test_session_requests_on_postgres_take_the_sql_path(client, monkeypatch):
+    calls = []
+    for name in ("start", "progress", "complete"):
+        real = getattr(PostgresSessions, name)
+
+        async def counted(self, *args, _real=real, _name=name, **kwargs):
+            calls.append(_name)
+            return await _real(self, *args, **kwargs)
+
+        monkeypatch.setattr(PostgresSessions, name, counted)
+    session = start_participant(client)
+    assert session["status_code"] == 201 and session["labels"] == [] and session["next"] is not None
+    label_all(client, session)
+    progress = client.get("/api/session", headers=session["headers"]).json()
+    assert len(progress["labels"]) == len(every_action()) and progress["next"] is None
+    done = client.post("/api/complete", headers=session["headers"])
+    assert done.status_code == 200 and done.json()["status"] == "completed"
+    assert calls == ["start", "progress", "complete"]
+
+
+@on_postgres
+def test_concurrent_starts_of_one_assignment_on_two_workers_give_one_session(app):
+    """20 identities, each started at once on both workers: one row each, one 201 and one resume."""
+    rs = app.state.running_study
+    ids = [mturk_ids(f"W{i}", f"A{i}") for i in range(20)]
+
+    async def work(a, b):
+        return await asyncio.gather(*(w.start(rs, "mturk", i) for i in ids for w in (a, b)))
+
+    outcomes = run_workers(app, 2, work)
+    rows = participants(app)
+    assert len(rows) == len(ids)
+    for k in range(len(ids)):
+        (first, created_1), (second, created_2) = outcomes[2 * k], outcomes[2 * k + 1]
+        assert sorted([created_1, created_2]) == [False, True]
+        assert first["participant"] == second["participant"] and first["clip_order"] == second["clip_order"]
+    # the token of the later answer is the one stored: each start replaced it in turn
+    assert len({r.token_hash for r in rows}) == len(ids)
+
+
+@on_postgres
+def test_a_resume_draws_no_id_so_clip_orders_stay_balanced(app):
+    """Clip orders cycle by participant id: resumes must not leave gaps in the ids."""
+    rs = app.state.running_study
+
+    async def work(sessions):
+        await sessions.start(rs, "mturk", mturk_ids("W1", "A1"))
+        for _ in range(3):
+            await sessions.start(rs, "mturk", mturk_ids("W1", "A1"))
+        return await sessions.start(rs, "mturk", mturk_ids("W2", "A2"))
+
+    second, created = run_workers(app, 1, work)
+    first, later = participants(app)
+    assert created and later.id == first.id + 1
+    assert second["clip_order"] == rs.order_for(first.id + 1)
+
+
+@on_postgres
+def test_resume_by_token_moves_the_session_and_without_it_another_assignment_is_refused(app):
+    rs = app.state.running_study
+
+    async def work(a, b):
+        started, _ = await a.start(rs, "mturk", mturk_ids("W1", "A1"))
+        with pytest.raises(SessionConflict, match=STARTED_ELSEWHERE[:30]):
+            await b.start(rs, "mturk", mturk_ids("W1", "A2"))
+        resumed, created = await b.start(rs, "mturk", mturk_ids("W1", "A2"), started["token"])
+        return started, resumed, created
+
+    started, resumed, created = run_workers(app, 2, work)
+    assert not created and resumed["participant"] == started["participant"] and resumed["token"] != started["token"]
+    [row] = participants(app)
+    assert row.raw_ids["assignment_id"] == "A2"
+    with Session(app.state.engine) as db:
+        assert current_participant(db, rs, started["token"]) is None  # the old token no longer works
+        assert current_participant(db, rs, resumed["token"]).id == row.id
+
+
+@on_postgres
+def test_completion_freezes_labels_sent_at_the_same_time_through_another_worker(app):
+    """A completion on one worker and label changes on the other: each change is either committed
+    before the completion (acknowledged, and in the history) or refused; nothing changes after."""
+    rs = app.state.running_study
+    actions = every_action()
+
+    async def work(sessions, other):
+        started, _ = await sessions.start(rs, "mturk", mturk_ids())
+        writer = PostgresLabelWriter.for_engine(app.state.engine)
+        try:
+            def change(clip, step, label):
+                return LabelWrite(token_hash(started["token"]), rs.study.id, clip, step, label, 800,
+                                  rs.max_revisions)
+
+            for clip, step in actions:
+                await writer.save(change(clip, step, "good"))
+            racing = [writer.save(change(clip, step, "bad")) for clip, step in actions]
+            done, *changes = await asyncio.gather(other.complete(rs, started["token"]), *racing)
+            after = await writer.save(change(*actions[0], "not_sure"))
+        finally:
+            await writer.close()
+        return started, done, changes, after
+
+    started, done, changes, after = run_workers(app, 2, work)
+    assert done["status"] == "completed" and isinstance(after, SessionFinished)
+    assert all(isinstance(c, (int, SessionFinished)) for c in changes)
+    [p] = participants(app)
+    with Session(app.state.engine) as db:
+        events = db.execute(sa.select(LabelEvent).where(LabelEvent.participant_id == p.id)).scalars().all()
+        labels = db.execute(sa.select(Label).where(Label.participant_id == p.id)).scalars().all()
+    acknowledged = sum(isinstance(c, int) for c in changes)
+    assert len(events) == len(actions) + acknowledged
+    assert all(e.created_at <= p.completed_at for e in events)
+    assert all(lab.updated_at <= p.completed_at for lab in labels)
+
+
+@on_postgres
+def test_the_sql_path_gives_the_orm_paths_bodies(app, client):
+    """The same requests through PostgresSessions and through start_session/complete_session answer alike,
+    and each path reads back what the other stored."""
+    rs = app.state.running_study
+    sql_started, created = run_workers(app, 1, lambda sessions: sessions.start(rs, "mturk", mturk_ids("W1", "A1")))
+    with Session(app.state.engine) as db:
+        orm = start_session(db, rs, "mturk", mturk_ids("W2", "A2"))
+        db.commit()
+        orm_order, orm_token = [int(c) for c in orm.participant.clip_order.split("-")], orm.token
+    assert created and orm.created and sql_started["labels"] == [] and sql_started["status"] == "started"
+    assert orm_order == rs.order_for(2) and sql_started["clip_order"] == rs.order_for(1)
+    for token in (sql_started["token"], orm_token):
+        label_all(client, {"headers": {"X-Session-Token": token}})
+    sql_done = run_workers(app, 1, lambda sessions: sessions.complete(rs, sql_started["token"]))
+    with Session(app.state.engine) as db:
+        orm_done = complete_session(db, rs, current_participant(db, rs, orm_token))
+    for done, assignment in ((sql_done, "A1"), (orm_done, "A2")):
+        assert (done["status"], done["outcome"]) == ("completed", "completed")
+        assert done["submit"]["fields"] == {"assignmentId": assignment, "completionCode": done["completion_code"]}
+    assert sql_done["submit"]["action"] == orm_done["submit"]["action"]
+    # completing again gives what is stored, whichever path stored it
+    assert run_workers(app, 1, lambda sessions: sessions.complete(rs, orm_token)) == orm_done
+    with Session(app.state.engine) as db:
+        assert complete_session(db, rs, current_participant(db, rs, sql_started["token"])) == sql_done
