@@ -11,7 +11,9 @@ app.rendering.framing and prints the worst case of each figure of issue #13: the
 grid's share of the frame, the share of the grid the robot hides, the smallest cube,
 whether the gripper's cell was always in view, the smallest per-move shift of the
 gripper (share of the frame's width), the smallest grey-level gap of the cubes and how
-much of the arm shows.
+much of the arm shows, all outside the overview inset; then the most the inset covers of
+the grid, the cubes and the markers, the smallest part of the robot in the inset (share
+of the inset's pixels) and the smallest shift of the gripper in the inset over a clip.
 
 ``--search`` explores cameras (at 320x240 by default): for each heading, elevation,
 lens and lookat (the grid's centre, or moved toward the robot), the distance at which
@@ -20,6 +22,7 @@ in ``--framing``. It prints, per camera, whether issue #13's rules hold (grid in
 frame, both cubes >= 0.5 % of the frame, gripper's cell in view, shift >= 8 %, robot
 hiding <= 12 % of the grid) and the share of frames in which each part of the arm
 shows with >= 0.4 % of the frame's pixels. This is how the default camera was chosen.
+The search measures the clips' camera alone: its scene has no inset.
 """
 
 from __future__ import annotations
@@ -87,11 +90,17 @@ def framing(width: int, height: int, fps: int) -> None:
     reader = FrameReader(scene)
     hidden, robot, cube, grey, shift, frames, cell_always = 0.0, [], [], [], [], 0, True
     arm = {part: [] for part in ("forearm", "wrist", "gripper")}
+    covered, inset_part, inset_shift = 0, 1.0, []
+    inset_px = scene.inset.width * scene.inset.height
     try:
         for path in study.paths:
             ends = []
             for i, (frame, _) in enumerate(scene.play(path.cells, timing)):
                 r = reader.read(frame)
+                if i == 0:
+                    inset_first = r.inset_gripper_px
+                covered = max(covered, *r.under_inset.values())
+                inset_part = min(inset_part, min(r.inset_parts.values()) / inset_px)
                 frames += 1
                 hidden = max(hidden, r.grid_hidden_fraction)
                 robot.append(r.robot_fraction)
@@ -102,6 +111,7 @@ def framing(width: int, height: int, fps: int) -> None:
                     shares.append(r.arm_pixels[part] / (width * height))
                 if i == 0 or (i - timing.start_frames + 1) % timing.action_frames == 0 and i >= timing.start_frames:
                     ends.append(r.gripper_px)
+            inset_shift.append(np.linalg.norm(np.subtract(r.inset_gripper_px, inset_first)) / scene.inset.width)
             ends = np.array(ends[: len(path.cells)])
             shift.extend(np.linalg.norm(np.diff(ends, axis=0), axis=1) / width)
     finally:
@@ -113,7 +123,10 @@ def framing(width: int, height: int, fps: int) -> None:
         f"{min(cube):.2%}; gripper's cell always in view: {cell_always}; smallest move shift {min(shift):.1%} "
         f"of the width; smallest red/blue grey gap {min(grey):.0f}/255; smallest wrist {min(arm['wrist']):.2%} "
         f"and gripper {min(arm['gripper']):.2%} of the frame; forearm on >= 0.4 % of the frame in "
-        f"{np.mean(np.array(arm['forearm']) >= 0.004):.0%} of the frames"
+        f"{np.mean(np.array(arm['forearm']) >= 0.004):.0%} of the frames; the inset ({scene.inset.width}x"
+        f"{scene.inset.height} in {scene.inset.box}) covers at most {covered} px of the grid, cubes and markers, "
+        f"shows each part of the robot on >= {inset_part:.1%} of its pixels, and its gripper moves >= "
+        f"{min(inset_shift):.1%} of its width over a clip"
     )
 
 
@@ -136,10 +149,11 @@ def search(width: int = 320, height: int = 240) -> None:
     from app.rendering import scene as sc
     from app.rendering.framing import ARM_PARTS, FrameReader, grid_corners, polygon_area
     from app.rendering.gl import configure_gl
-    from pipeline.study import StudyCamera, load_study
+    from pipeline.study import StudyCamera, StudyInset, load_study
 
     configure_gl()
     study = load_study()
+    study = study.model_copy(update={"camera": study.camera.model_copy(update={"inset": StudyInset(enabled=False)})})
     start = time.perf_counter()
     scene = sc.FetchGridScene(study, width, height)
     timing = sc.ClipTiming(fps=5, start_frames=1, action_frames=3, end_frames=1)

@@ -169,6 +169,29 @@ class ConnectSettings(_Frozen):
     redirects: ConnectRedirects = ConnectRedirects()
 
 
+class StudyInset(_Frozen):
+    """A small live overview of the whole robot at its table, in a corner of every frame.
+
+    The clips' camera must keep the grid at 45 % of the frame, so it shows the arm only
+    from the wrist down, which from above reads as a grey block coming in from the top
+    edge (the upper arm and elbow are 0.55-0.7 m above the table, out of any such view).
+    The inset shows the same simulation frame from a second, wider camera (the
+    instructions' overview, app.rendering.inset): shoulder, elbow, forearm, wrist and
+    gripper reaching over the table, so the close-up is read as a robot's arm. On by
+    default: in the top-left corner, at 26 % of the frame's width (about 100 px of a
+    390 px phone screen), it lies above the grid's far row and covers no cell, cube or
+    marker in any frame of the paper's clips (measured in tests/app/test_rendering.py).
+    """
+
+    enabled: bool = Field(default=True, description="draw the overview inset into every frame")
+    width_fraction: float = Field(
+        default=0.26, ge=0.1, le=0.4, description="the inset's width (its border included) / the frame's width"
+    )
+    corner: Literal["top-left", "top-right", "bottom-left", "bottom-right"] = Field(
+        default="top-left", description="the frame corner the inset sits in"
+    )
+
+
 class StudyCamera(_Frozen):
     """Where the videos' fixed camera stands: it looks at ``lookat`` from ``distance_m`` away.
 
@@ -179,8 +202,8 @@ class StudyCamera(_Frozen):
     frame and the forearm in over a third of them, and the arm reaches in from the top
     edge, hiding at most 11% of the grid, only cells behind the gripper (measured in
     tests/app/test_rendering.py). The upper arm and elbow, 0.55-0.7 m above the table,
-    cannot be in such a frame (``bench/render.py --search``); the instructions' still
-    shows the whole robot in an inset (app.rendering.stills).
+    cannot be in such a frame (``bench/render.py --search``); every frame shows the whole
+    robot in an inset (``inset``, :class:`StudyInset`).
     """
 
     lookat: tuple[float, float, float] = Field(
@@ -193,6 +216,7 @@ class StudyCamera(_Frozen):
     )
     elevation_deg: float = Field(default=-56.0, ge=-90.0, le=0.0, description="-90 is straight down")
     fovy_deg: float = Field(default=10.0, gt=5.0, lt=120.0, description="vertical field of view")
+    inset: StudyInset = Field(default=StudyInset(), description="the overview of the whole robot in a corner")
 
 
 class StudyPlatforms(_Frozen):

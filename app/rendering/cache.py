@@ -14,6 +14,9 @@ Files in a study directory:
 * per clip ``clip{index}-{path}.mp4`` (H.264), ``.webm`` (VP9), ``-poster.jpg``;
 * ``guide.jpg`` — the instructions' still: both cubes named, a good and a bad move
   (:func:`app.rendering.stills.guide_still`).
+
+Every frame, poster and the guide carry the study's overview inset of the whole robot
+(:mod:`app.rendering.inset`); ``render.json`` records its fitted camera (``inset_camera``).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from app.rendering.errors import RenderError
 from pipeline.study import StudyDefinition
 
 #: Bump whenever the scene, the motion, the timing or the encoding changes the output.
-RENDERER_VERSION = "fetch-grid-4"
+RENDERER_VERSION = "fetch-grid-5"
 
 MANIFEST_NAME = "manifest.json"
 RENDER_INFO_NAME = "render.json"
@@ -170,6 +173,7 @@ def _render_into(tmp: Path, study: StudyDefinition, *, width: int, height: int, 
                     "cell_centres_m": [_rounded(sc.cell_centre(c, study.grid_size)) for c in path.cells],
                     "gripper_at_step_end_m": grip_at_end,
                 })
+        inset_view = None if scene.inset is None else scene.inset.view
     finally:
         scene.close()
     info = {
@@ -180,6 +184,7 @@ def _render_into(tmp: Path, study: StudyDefinition, *, width: int, height: int, 
                  "centre_xy_m": list(sc.GRID_CENTRE_XY), "table_top_z_m": sc.TABLE_TOP_Z,
                  "axes": "grid +x = world +x (away from the robot); grid +y = world -y (robot's right)"},
         "camera": study.camera.model_dump(mode="json"),
+        "inset_camera": None if inset_view is None else inset_view.model_dump(mode="json"),
         "versions": package_versions(),
         "clips": measured,
     }

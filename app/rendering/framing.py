@@ -25,6 +25,15 @@ ARM_PARTS = {
     "wrist": ("wrist_flex_link", "wrist_roll_link"),
     "gripper": ("gripper_link", "r_gripper_finger_link", "l_gripper_finger_link"),
 }
+#: The parts the overview inset must show in every frame: the arm as in :data:`ARM_PARTS`
+#: (the elbow and forearm together, small at an inset's size) and the torso and base it stands on.
+INSET_PARTS = {
+    "upper arm": ARM_PARTS["upper arm"],
+    "elbow/forearm": ARM_PARTS["elbow"] + ARM_PARTS["forearm"],
+    "wrist": ARM_PARTS["wrist"],
+    "gripper": ARM_PARTS["gripper"],
+    "torso/base": ("torso_lift_link", "torso_fixed_link", "base_link"),
+}
 
 
 @dataclass(frozen=True)
@@ -40,6 +49,16 @@ class FrameReading:
     * ``gripper_cell``: the cell nearest below the gripper; ``gripper_cell_visible``:
       its centre's pixel shows the grid, a marker or a cube, not the robot;
     * ``gripper_px``: the gripper's projected position ``(u, v)`` in pixels.
+
+    With an overview inset (:mod:`app.rendering.inset`) every pixel count above is of the
+    frame outside the inset, and ``gripper_cell_visible`` needs the cell's centre outside it;
+    then also:
+
+    * ``under_inset``: pixels the inset covers of the grid's outline ("grid"), of each cube
+      and of the markers ("markers": the start cell's outline and the gripper's shadow);
+    * ``inset_parts``: pixels showing each part of :data:`INSET_PARTS` in the inset, by name;
+    * ``inset_gripper_px``: the gripper's projected position ``(u, v)`` in the inset, pixels
+      from the inset picture's top-left corner.
     """
 
     grid_fraction: float
@@ -51,6 +70,9 @@ class FrameReading:
     gripper_cell: tuple[int, int]
     gripper_cell_visible: bool
     gripper_px: tuple[float, float]
+    under_inset: dict[str, int] | None = None
+    inset_parts: dict[str, int] | None = None
+    inset_gripper_px: tuple[float, float] | None = None
 
 
 def grid_corners(grid_size: int) -> np.ndarray:
@@ -103,15 +125,19 @@ class FrameReader:
         self._visible_cell = (self._grid, *self._objects.values())
         robot_bodies = [b for b in range(model.nbody) if model.body(b).name.startswith("robot0:")]
         self._robot = np.flatnonzero(np.isin(model.geom_bodyid, robot_bodies))
-        self._arm = {
+        self._arm, self._inset_parts = ({
             part: np.flatnonzero(np.isin(model.geom_bodyid, [model.body(f"robot0:{b}").id for b in bodies]))
-            for part, bodies in ARM_PARTS.items()
-        }
+            for part, bodies in parts.items()
+        } for parts in (ARM_PARTS, INSET_PARTS))
         n = scene.study.grid_size
         corners = scene.project(grid_corners(n))
         self.grid_outline_px = corners
         self._grid_mask = inside_convex(corners, scene.width, scene.height)
         self._grid_fraction = polygon_area(corners) / (scene.width * scene.height)
+        self._inset_mask = np.zeros((scene.height, scene.width), dtype=bool)
+        if scene.inset is not None:
+            u0, v0, u1, v1 = scene.inset.box
+            self._inset_mask[v0:v1, u0:u1] = True
 
     def read(self, frame: np.ndarray) -> FrameReading:
         """Measure ``frame`` (h, w, 3) uint8, the scene's render of its current state."""
@@ -119,14 +145,17 @@ class FrameReader:
         seg = scene.segmentation()
         ids, types = seg[..., 0], seg[..., 1]
         geoms = np.where(types == self._geom, ids, -1)
-        robot = np.isin(geoms, self._robot)
-        arm_pixels = {part: int(np.isin(geoms, arm).sum()) for part, arm in self._arm.items()}
+        covered, outside = self._inset_mask, ~self._inset_mask
+        robot = np.isin(geoms, self._robot) & outside
+        arm_pixels = {part: int((np.isin(geoms, arm) & outside).sum()) for part, arm in self._arm.items()}
         grey = frame.astype(float) @ np.array(LUMA_WEIGHTS)
-        object_pixels, object_grey = {}, {}
+        object_pixels, object_grey, under_inset = {}, {}, {"grid": int((self._grid_mask & covered).sum())}
         for which, gid in self._objects.items():
             mask = (types == self._geom) & (ids == gid)
-            object_pixels[which] = int(mask.sum())
-            object_grey[which] = float(grey[mask].mean()) if mask.any() else float("nan")
+            object_pixels[which] = int((mask & outside).sum())
+            object_grey[which] = float(grey[mask & outside].mean()) if (mask & outside).any() else float("nan")
+            under_inset[which] = int((mask & covered).sum())
+        under_inset["markers"] = int(((types == self._marker) & covered).sum())
         grip = scene.grip_position()
         n = scene.study.grid_size
         cell = nearest_cell(grip[:2], n)
@@ -134,9 +163,15 @@ class FrameReader:
         u, v = scene.project(centre)[0]
         iu, iv = int(u), int(v)
         on_frame = 0 <= iu < scene.width and 0 <= iv < scene.height
-        shows = (int(ids[iv, iu]), int(types[iv, iu])) if on_frame else (-1, -1)
+        shows = (int(ids[iv, iu]), int(types[iv, iu])) if on_frame and not covered[iv, iu] else (-1, -1)
         cell_visible = shows[1] == self._marker or shows in {(g, self._geom) for g in self._visible_cell}
         gu, gv = scene.project(grip)[0]
+        inset_parts = inset_gripper_px = None
+        if scene.inset is not None:
+            inset_seg = scene.inset.segmentation()
+            inset_geoms = np.where(inset_seg[..., 1] == self._geom, inset_seg[..., 0], -1)
+            inset_parts = {part: int(np.isin(inset_geoms, g).sum()) for part, g in self._inset_parts.items()}
+            inset_gripper_px = tuple(float(c) for c in scene.inset.project(grip)[0])
         return FrameReading(
             grid_fraction=self._grid_fraction,
             grid_hidden_fraction=float(robot[self._grid_mask].mean()),
@@ -147,4 +182,7 @@ class FrameReader:
             gripper_cell=cell,
             gripper_cell_visible=bool(cell_visible),
             gripper_px=(float(gu), float(gv)),
+            under_inset=under_inset if scene.inset is not None else None,
+            inset_parts=inset_parts,
+            inset_gripper_px=inset_gripper_px,
         )

@@ -234,10 +234,15 @@ class FetchGridScene:
         self._start = study.start
         mujoco.mj_forward(self.model, self.data)
         self.set_camera(study.camera)
+        self.inset = None
+        if study.camera.inset.enabled:
+            from app.rendering.inset import Inset
+
+            self.inset = Inset(self, study.camera.inset)
 
     def set_camera(self, camera: StudyCamera) -> None:
         """View the scene from ``camera`` from now on (the clips use the study's; the
-        instructions' still a wider one, see app.rendering.stills.overview_camera)."""
+        inset's camera is fitted with it, see app.rendering.inset.overview_camera)."""
         mujoco = self._mujoco
         self.camera.lookat[:] = camera.lookat
         self.camera.distance = camera.distance_m
@@ -246,22 +251,16 @@ class FetchGridScene:
         self.model.vis.global_.fovy = camera.fovy_deg
         self.view = camera
         self.renderer.update_scene(self.data, camera=self.camera)
-        # A view is fixed, so its projection is read once from the camera MuJoCo renders
-        # with: mono rendering averages the scene's two eye cameras (mjr_render does the same).
-        gl = mujoco.mjv_averageCamera(self.renderer.scene.camera[0], self.renderer.scene.camera[1])
-        self._eye = np.array(gl.pos, dtype=float)
-        forward, up = np.array(gl.forward, dtype=float), np.array(gl.up, dtype=float)
-        self._axes = np.stack([np.cross(forward, up), up, forward])  # camera right, up, forward
-        # mjr_render widens a frustum of width 0 to the viewport's aspect ratio.
-        self._half_h = (gl.frustum_top - gl.frustum_bottom) / 2 / gl.frustum_near
-        self._centre_v = (gl.frustum_top + gl.frustum_bottom) / 2 / gl.frustum_near
+        self._projection = Projection.of(self.renderer, self.width, self.height)
 
     @property
     def view_axes(self) -> np.ndarray:
         """The current view's unit vectors in world coordinates, rows (right, up, forward), shape (3, 3)."""
-        return self._axes.copy()
+        return self._projection.axes.copy()
 
     def close(self) -> None:
+        if self.inset is not None:
+            self.inset.close()
         self.renderer.close()
 
     # ------------------------------------------------------------ physics
@@ -305,7 +304,13 @@ class FetchGridScene:
 
     # ------------------------------------------------------------- frames
     def render(self) -> np.ndarray:
-        """The current view with its markers, uint8 RGB of shape (height, width, 3)."""
+        """The current view with its markers and the overview inset (if the study has one),
+        uint8 RGB of shape (height, width, 3)."""
+        frame = self.render_view()
+        return frame if self.inset is None else self.inset.paste(frame)
+
+    def render_view(self) -> np.ndarray:
+        """The current view with its markers and without the inset, uint8 RGB (height, width, 3)."""
         self._update_scene()
         return self.renderer.render()
 
@@ -315,25 +320,12 @@ class FetchGridScene:
         ``[..., 0]`` is a geom id and ``[..., 1]`` its ``mjtObj`` type (mjOBJ_GEOM);
         the markers are ``(-1, mjOBJ_UNKNOWN)`` and the background ``(-1, -1)``.
         """
-        self.renderer.enable_segmentation_rendering()
-        try:
-            self._update_scene()
-            return self.renderer.render()
-        finally:
-            self.renderer.disable_segmentation_rendering()
+        return render_segmentation(self.renderer, self._update_scene)
 
     def project(self, points: np.ndarray) -> np.ndarray:
-        """Pixel coordinates ``(u, v)`` of world points, shape (n, 3) m -> (n, 2) px.
-
-        ``u`` runs right and ``v`` down from the frame's top-left corner, in the
-        pinhole model MuJoCo renders with; points must be in front of the camera.
-        """
-        rel = (np.atleast_2d(points) - self._eye) @ self._axes.T  # (n, 3): right, up, depth
-        x, y = rel[:, 0] / rel[:, 2], rel[:, 1] / rel[:, 2]
-        aspect = self.width / self.height
-        u = (x / (self._half_h * aspect) + 1) / 2 * self.width
-        v = (1 - (y - self._centre_v) / self._half_h) / 2 * self.height
-        return np.stack([u, v], axis=1)
+        """Pixel coordinates ``(u, v)`` of world points in the current view, (n, 3) m -> (n, 2) px
+        (see :class:`Projection`)."""
+        return self._projection(points)
 
     def _update_scene(self) -> None:
         self.renderer.update_scene(self.data, camera=self.camera)
@@ -399,6 +391,60 @@ class FetchGridScene:
                 yield still
         for _ in range(timing.end_frames):
             yield still
+
+
+def render_segmentation(renderer, update_scene) -> np.ndarray:
+    """``renderer``'s segmentation image, int32 (height, width, 2), after calling ``update_scene()``."""
+    renderer.enable_segmentation_rendering()
+    try:
+        update_scene()
+        return renderer.render()
+    finally:
+        renderer.disable_segmentation_rendering()
+
+
+@dataclass(frozen=True)
+class Projection:
+    """The pinhole model MuJoCo renders one view with, for a ``width × height`` image.
+
+    ``eye`` (3,) m is the camera's position, ``axes`` (3, 3) its right, up and forward
+    unit vectors (rows), ``half_h`` and ``centre_v`` the frustum's half-height and
+    vertical centre at unit depth.
+    """
+
+    eye: np.ndarray
+    axes: np.ndarray
+    half_h: float
+    centre_v: float
+    width: int
+    height: int
+
+    @classmethod
+    def of(cls, renderer, width: int, height: int) -> "Projection":
+        """The projection of ``renderer``'s scene as last updated (``update_scene``)."""
+        import mujoco
+
+        # A view is fixed, so its projection is read once from the camera MuJoCo renders
+        # with: mono rendering averages the scene's two eye cameras (mjr_render does the same).
+        gl = mujoco.mjv_averageCamera(renderer.scene.camera[0], renderer.scene.camera[1])
+        forward, up = np.array(gl.forward, dtype=float), np.array(gl.up, dtype=float)
+        # mjr_render widens a frustum of width 0 to the viewport's aspect ratio.
+        return cls(eye=np.array(gl.pos, dtype=float), axes=np.stack([np.cross(forward, up), up, forward]),
+                   half_h=(gl.frustum_top - gl.frustum_bottom) / 2 / gl.frustum_near,
+                   centre_v=(gl.frustum_top + gl.frustum_bottom) / 2 / gl.frustum_near, width=width, height=height)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """Pixel coordinates ``(u, v)`` of world points, shape (n, 3) m -> (n, 2) px.
+
+        ``u`` runs right and ``v`` down from the image's top-left corner; points must
+        be in front of the camera.
+        """
+        rel = (np.atleast_2d(points) - self.eye) @ self.axes.T  # (n, 3): right, up, depth
+        x, y = rel[:, 0] / rel[:, 2], rel[:, 1] / rel[:, 2]
+        aspect = self.width / self.height
+        u = (x / (self.half_h * aspect) + 1) / 2 * self.width
+        v = (1 - (y - self.centre_v) / self.half_h) / 2 * self.height
+        return np.stack([u, v], axis=1)
 
 
 class _MinimumJerk:

@@ -2,8 +2,8 @@
 
 * :func:`guide_still` — the start frame with both cubes ringed and named (which one
   the participants judge by, and that the other is there too), two arrows from the
-  start cell: one good move (toward the told object) and one bad move, and in its
-  top-left corner an inset of the whole robot at its table (:func:`overview_camera`).
+  start cell: one good move (toward the told object) and one bad move, and (as in
+  every frame) the inset of the whole robot at its table (:mod:`app.rendering.inset`).
 * :func:`path_still` — a clip's last frame with its path drawn over the grid, the
   picture the paper's Fig. 5 gives for each video.
 * :func:`write_stills` — ``clear-study render --stills``: one still per clip and the
@@ -22,31 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from app.rendering import scene as sc
-from app.rendering.framing import grid_corners
 from pipeline.actions import DELTAS
-from pipeline.study import Cell, StudyCamera, StudyDefinition, move_is_correct
+from pipeline.study import Cell, StudyDefinition, move_is_correct
 
 #: Text and line colours: white with a black outline reads on the grid and on the robot.
 INK = (255, 255, 255)
 OUTLINE = (0, 0, 0)
-#: The robot's bodies (``robot0:`` prefix omitted) the overview keeps in its frame: the
-#: whole arm and the head, so that the robot reads as a Fetch reaching over the table.
-OVERVIEW_BODIES = ("shoulder_pan_link", "shoulder_lift_link", "elbow_flex_link", "wrist_roll_link",
-                   "gripper_link", "head_tilt_link")
-#: The overview looks from the clips' side, turned 30° so the arm is seen from its side
-#: (its elbow bent over the table) while the cubes keep their left-right order, and
-#: lower, so the robot stands against its torso and head rather than the floor.
-OVERVIEW_AZIMUTH_TURN_DEG = 30.0
-OVERVIEW_ELEVATION_DEG = -35.0
-OVERVIEW_FOVY_DEG = 20.0
-#: Share of the frame kept free around the overview's bodies, and the head's height
-#: above its tilt link's origin (metres) so the head is not cut.
-OVERVIEW_MARGIN = 0.06
-HEAD_TOP_ABOVE_TILT_M = 0.12
-#: The inset's size as a share of the guide's width and height.
-INSET_SCALE = 0.25
-
-
 def told_and_other(study: StudyDefinition) -> tuple[str, str]:
     """The roles ("goal" / "distractor") of the object participants judge by, and of the other one."""
     other = "goal" if study.told_goal == "distractor" else "distractor"
@@ -111,82 +92,14 @@ def _label(draw, xy, text: str, font, anchor: str) -> None:
                         anchor=anchor, align=align)
 
 
-def overview_camera(scene: sc.FetchGridScene) -> StudyCamera:
-    """A view of the whole robot and the grid for ``scene``'s current pose, turned a little from the study's camera.
-
-    The clips' camera cannot show the upper arm and elbow (0.55-0.7 m above the
-    table) while the grid fills 45 % of the frame, so the instructions show them here.
-    The lookat and distance are fitted so that the grid's corners and
-    :data:`OVERVIEW_BODIES` project inside the frame with :data:`OVERVIEW_MARGIN` to spare.
-    """
-    m, d = scene.model, scene.data
-    bodies = [d.xpos[m.body(f"robot0:{name}").id] for name in OVERVIEW_BODIES]
-    bodies[-1] = bodies[-1] + [0.0, 0.0, HEAD_TOP_ABOVE_TILT_M]
-    points = np.vstack([grid_corners(scene.study.grid_size), *bodies])
-    lookat = (points.min(axis=0) + points.max(axis=0)) / 2
-    camera = scene.study.camera.model_copy(update={
-        "azimuth_deg": scene.study.camera.azimuth_deg + OVERVIEW_AZIMUTH_TURN_DEG,
-        "elevation_deg": OVERVIEW_ELEVATION_DEG, "fovy_deg": OVERVIEW_FOVY_DEG,
-    })
-    size = np.array([scene.width, scene.height], dtype=float)
-    original = scene.view
-    try:
-        distance = camera.distance_m
-        for _ in range(3):  # centre the points' projection, then fit the distance to it
-            centre = tuple(float(c) for c in lookat)
-            distance = _fit_distance(scene, camera.model_copy(update={"lookat": centre}), points, size)
-            camera = camera.model_copy(update={"lookat": centre, "distance_m": distance})
-            scene.set_camera(camera)
-            px = scene.project(points)
-            du, dv = (px.min(axis=0) + px.max(axis=0)) / 2 - size / 2
-            metres_per_px = 2 * distance * np.tan(np.radians(camera.fovy_deg) / 2) / scene.height
-            right, up, _ = scene.view_axes
-            lookat = lookat + (du * right - dv * up) * metres_per_px
-    finally:
-        scene.set_camera(original)
-    return camera
-
-
-def _fit_distance(scene: sc.FetchGridScene, camera: StudyCamera, points: np.ndarray, size: np.ndarray) -> float:
-    """The smallest distance (m, to 1 mm) at which ``points`` (n, 3) project inside the margin."""
-    near, far = 0.3, 10.0
-    while far - near > 0.001:
-        mid = (near + far) / 2
-        scene.set_camera(camera.model_copy(update={"distance_m": mid}))
-        px = scene.project(points)
-        inside = np.all((px >= OVERVIEW_MARGIN * size) & (px <= (1 - OVERVIEW_MARGIN) * size))
-        near, far = (near, mid) if inside else (mid, far)
-    return far
-
-
-def _inset(image, scene: sc.FetchGridScene) -> None:
-    """Paste the overview of the whole robot, outlined, into ``image``'s top-left corner."""
-    from PIL import Image
-
-    original = scene.view
-    scene.set_camera(overview_camera(scene))
-    try:
-        whole = Image.fromarray(scene.render())
-    finally:
-        scene.set_camera(original)
-    w, h = round(INSET_SCALE * scene.width), round(INSET_SCALE * scene.height)
-    border = max(1, scene.height // 240)
-    small = whole.resize((w, h), Image.Resampling.LANCZOS)
-    frame = Image.new("RGB", (w + 4 * border, h + 4 * border), OUTLINE)
-    frame.paste(Image.new("RGB", (w + 2 * border, h + 2 * border), INK), (border, border))
-    frame.paste(small, (2 * border, 2 * border))
-    image.paste(frame, (0, 0))
-
-
 def guide_still(scene: sc.FetchGridScene) -> np.ndarray:
-    """The start frame with both cubes ringed and named, a good and a bad move, and an
-    inset of the whole robot in the top-left corner, (h, w, 3) uint8."""
+    """The start frame (with its inset of the whole robot) with both cubes ringed and named
+    and a good and a bad move, (h, w, 3) uint8."""
     from PIL import Image, ImageDraw
 
     study = scene.study
     scene.reset(study.start)
     image = Image.fromarray(scene.render())
-    _inset(image, scene)
     draw = ImageDraw.Draw(image)
     font = _font(scene.height)
     told, other = told_and_other(study)

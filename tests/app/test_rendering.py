@@ -77,6 +77,7 @@ def test_videos_are_h264_mp4_and_vp9_webm_with_posters(rendered):
 def test_gripper_ends_each_action_over_the_next_cell(rendered, study):
     info = json.loads((rendered.directory / "render.json").read_text())
     assert info["versions"]["mujoco"] and info["gl_backend"] in ("egl", "osmesa")
+    assert info["inset_camera"]["azimuth_deg"] == study.camera.azimuth_deg + 30, "the inset's fitted camera"
     for clip, path in zip(info["clips"], study.paths):
         assert clip["cells"] == [list(c) for c in path.cells]
         for k, grip in enumerate(clip["gripper_at_step_end_m"]):
@@ -181,7 +182,7 @@ def test_the_arm_reaches_in_recognisably_in_every_frame(framing):
     """The wrist and the gripper show in every frame and the forearm above them in at least
     a third of the frames; the robot takes 10-20 % of the frame. (The upper arm and elbow are
     0.55-0.7 m above the table: no view keeping the grid at 45 % of the frame shows them,
-    so the instructions' still shows them, see the overview test below.)"""
+    so the inset shows them, see the inset tests below.)"""
     _, readings, _, _ = framing
     frames = [r for clip in readings.values() for r, _ in clip]
     for r in frames:
@@ -191,23 +192,58 @@ def test_the_arm_reaches_in_recognisably_in_every_frame(framing):
     assert forearm >= 1 / 3, forearm
 
 
-def test_the_guides_overview_shows_the_whole_arm_and_both_cubes(study):
-    from app.rendering.stills import INK, INSET_SCALE, OUTLINE, guide_still, overview_camera
+def test_the_inset_sits_top_left_and_covers_no_cell_cube_or_marker_in_any_frame(framing, study):
+    """The inset's box is 26 % of the width in the top-left corner, and in every frame of every clip
+    the grid's outline, both cubes and the markers lie wholly outside it (so do the gripper's cell's
+    centre, see the test of the cells above, and the rules measured outside it)."""
+    reader, readings, _, _ = framing
+    width, height = FRAMING_SIZE
+    u0, v0, u1, v1 = reader.scene.inset.box
+    assert (u0, v0) == (0, 0) and abs((u1 - u0) / width - 0.26) < 0.01
+    assert abs((v1 - v0) / height - (u1 - u0) / width) < 0.03, "the frame's aspect ratio inside its border"
+    for name, frames in readings.items():
+        for k, (r, _) in enumerate(frames):
+            assert r.under_inset == {"grid": 0, "goal": 0, "distractor": 0, "markers": 0}, (name, k, r.under_inset)
+
+
+#: Pixels (of the inset at FRAMING_SIZE, 79×59: 0.4 % of it) from which a part of the robot counts as in the inset.
+INSET_PART_PIXELS = 20
+
+
+def test_the_inset_shows_the_whole_robot_reaching_in_every_frame(framing, study):
+    """Segmentation of the inset's camera: the upper arm, elbow and forearm, wrist, gripper and the
+    torso and base show in every frame, and the gripper in the inset moves with the clip's."""
+    reader, readings, _, _ = framing
+    inset = reader.scene.inset
+    for name, frames in readings.items():
+        for k, (r, _) in enumerate(frames):
+            assert min(r.inset_parts.values()) >= INSET_PART_PIXELS, (name, k, r.inset_parts)
+            u, v = r.inset_gripper_px
+            assert 0 <= u < inset.width and 0 <= v < inset.height
+        moved = np.linalg.norm(np.subtract(frames[-1][0].inset_gripper_px, frames[0][0].inset_gripper_px))
+        assert moved >= 0.02 * inset.width, (name, moved)
+
+
+def test_the_inset_is_drawn_live_into_every_frame_and_the_guide(study):
+    """Each frame's inset is the overview of that frame's physics state, bordered; the guide has it
+    too, with the cubes ringed and named around it."""
+    from app.rendering.inset import BORDER_INNER, BORDER_OUTER
+    from app.rendering.stills import INK, OUTLINE, guide_still
 
     configure_gl()
     width, height = FRAMING_SIZE
+    timing = scene_module.ClipTiming(fps=5, start_frames=1, action_frames=3, end_frames=1)
     scene = scene_module.FetchGridScene(study, width, height)
     try:
-        scene.reset(study.start)
-        plain = scene.render()
-        overview = overview_camera(scene)
-        assert scene.view == study.camera, "the clips' camera is restored"
-        scene.set_camera(overview)
-        reader = FrameReader(scene)
-        whole = reader.read(scene.render())
-        scene.set_camera(study.camera)
+        inset = scene.inset
+        u0, v0, u1, v1 = inset.box
+        b = inset.border
+        frames = [f for f, _ in scene.play(study.paths[0].cells, timing)]
+        overview_at_end = inset.render()
+        plain_at_end = scene.render_view()
+        assert scene.view == study.camera, "the clips' camera is kept"
         guide = guide_still(scene)
-        assert scene.view == study.camera
+        plain, overview_at_start = scene.render_view(), inset.render()
         n = study.grid_size
         cell_px = max(np.linalg.norm(scene.project(np.array([[*scene_module.cell_centre(c, n), 0.4]]))[0]
                                      - scene.project(np.array([[*scene_module.cell_centre((0, 0), n), 0.4]]))[0])
@@ -217,20 +253,48 @@ def test_the_guides_overview_shows_the_whole_arm_and_both_cubes(study):
                                               + scene_module.object_side(n) / 2]]))[0] for w in ("goal", "distractor")}
     finally:
         scene.close()
-    # every part of the arm, from the upper arm to the fingers, and both cubes are in the overview
-    assert min(whole.arm_pixels.values()) >= ARM_PART_PIXELS, whole.arm_pixels
-    assert min(whole.object_pixels.values()) >= 20, whole.object_pixels
-    assert np.all((reader.grid_outline_px >= 0) & (reader.grid_outline_px <= [width, height]))
-    # the inset sits in the top-left corner; the start frame shows elsewhere
-    w, h = round(INSET_SCALE * width), round(INSET_SCALE * height)
-    assert not np.array_equal(guide[:h, :w], plain[:h, :w])
-    assert np.array_equal(guide[-h // 2:, :w], plain[-h // 2:, :w]), "nothing drawn on the grid's near rows"
+    last = frames[-1]
+    assert np.array_equal(last[v0 + 2 * b:v1 - 2 * b, u0 + 2 * b:u1 - 2 * b], overview_at_end)
+    assert np.all(last[v0, u0:u1] == BORDER_OUTER) and np.all(last[v0 + b, u0 + b:u1 - b] == BORDER_INNER)
+    # outside its box the frame is the clip's view untouched
+    outside = np.ones((height, width), dtype=bool)
+    outside[v0:v1, u0:u1] = False
+    assert np.array_equal(last[outside], plain_at_end[outside])
+    assert not np.array_equal(last[v0:v1, u0:u1], plain_at_end[v0:v1, u0:u1])
+    assert not np.array_equal(frames[0][v0:v1, u0:u1], last[v0:v1, u0:u1]), "the inset moves with the arm"
+    assert np.array_equal(guide[v0 + 2 * b:v1 - 2 * b, u0 + 2 * b:u1 - 2 * b], overview_at_start)
+    assert not np.array_equal(guide[v0:v1, u0:u1], plain[v0:v1, u0:u1]), "the guide has the inset"
+    assert np.array_equal(guide[-height // 8:, :u1], plain[-height // 8:, :u1]), "nothing drawn on the grid's near rows"
     # each cube is ringed: the ring at 0.75 of a cell around its centre is white or black all round
     for which, (u, v) in cubes.items():
         for angle in np.linspace(0, 2 * np.pi, 12, endpoint=False):
             x, y = u + 0.75 * cell_px * np.cos(angle), v + 0.75 * cell_px * np.sin(angle)
             patch = guide[int(y) - 1:int(y) + 2, int(x) - 1:int(x) + 2].reshape(-1, 3)
             assert any(tuple(p) in (INK, OUTLINE) for p in patch), (which, angle)
+
+
+def test_the_inset_is_a_study_setting(study):
+    from pipeline.study import StudyInset
+
+    configure_gl()
+    off = study.model_copy(update={"camera": study.camera.model_copy(update={"inset": StudyInset(enabled=False)})})
+    right = study.model_copy(update={"camera": study.camera.model_copy(
+        update={"inset": StudyInset(corner="bottom-right", width_fraction=0.2)})})
+    assert len({study.digest(), off.digest(), right.digest()}) == 3
+    for variant in (off, right):
+        scene = scene_module.FetchGridScene(variant, 64, 48)
+        try:
+            scene.reset(study.start)
+            frame, plain = scene.render(), scene.render_view()
+            if variant is off:
+                assert scene.inset is None and np.array_equal(frame, plain)
+                assert FrameReader(scene).read(frame).under_inset is None
+            else:
+                assert scene.inset.box == (64 - 13, 48 - 11, 64, 48)  # 13 px wide, 9×7 inside a 1 px border
+                assert not np.array_equal(frame[-11:, -13:], plain[-11:, -13:])
+                assert np.array_equal(frame[:-11], plain[:-11]) and np.array_equal(frame[:, :-13], plain[:, :-13])
+        finally:
+            scene.close()
 
 
 def test_red_and_blue_differ_in_grey_in_every_frame(framing):
