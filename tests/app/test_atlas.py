@@ -80,3 +80,36 @@ def test_the_atlas_is_cached_by_the_study_and_checked(tiny_study, tmp_path):
     (placeholder.directory / "manifest.json").write_text(json.dumps(broken))
     with pytest.raises(ValueError, match=r"lacks cell \(1, 1\)"):
         find_atlas(tiny_study, tmp_path)
+
+
+def test_every_move_carries_the_live_inset(tiny_study, tmp_path):
+    """The atlas's frames are the scene's: the overview inset in its corner, live (it changes during a
+    move), and the rest of the frame as the clips' view without it."""
+    from app.rendering import scene as sc
+    from app.rendering.gl import configure_gl
+    from pipeline.study import StudyInset
+
+    atlas = ensure_atlas(tiny_study, tmp_path, width=WIDTH, height=HEIGHT, fps=FPS, progress=False, workers=1)
+    east = atlas.segment((0, 0), ACTIONS.index("E"))
+    first, last = round(east["start"] * FPS), round(east["end"] * FPS)
+    moves = decoded(atlas.directory / "cell-0-0.webm")[first:last].astype(int)
+    configure_gl()
+    camera = tiny_study.camera.model_copy(update={"inset": StudyInset(enabled=False)})
+    scene = sc.FetchGridScene(tiny_study.model_copy(update={"camera": camera}), WIDTH, HEIGHT)
+    try:
+        plain = np.stack([f for f, _ in scene.play([(0, 0), (1, 0)], sc.ClipTiming(FPS, 1, len(moves) - 1, 0),
+                                                   touch=False)]).astype(int)
+    finally:
+        scene.close()
+    from app.rendering.inset import inset_layout
+
+    (u0, v0, u1, v1), _ = inset_layout(tiny_study.camera.inset, WIDTH, HEIGHT)
+    assert (u0, v0) == (0, 0)
+    box = np.zeros((HEIGHT, WIDTH), dtype=bool)
+    box[v0:v1, u0:u1] = True
+    far = np.ones((HEIGHT, WIDTH), dtype=bool)
+    far[:v1 + 16, :u1 + 16] = False  # beyond the codec's blocks that touch the inset
+    difference = np.abs(moves - plain).mean(axis=3)  # (frames, height, width)
+    assert difference[:, box].mean() > 20, "the inset is drawn into every frame of the move"
+    assert difference[:, far].mean() < 3.0, "and the rest is the view without it (up to VP9's losses)"
+    assert np.abs(moves[0][box] - moves[-1][box]).mean() > 1.0, "the inset's arm moves with the move"
