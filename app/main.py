@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import gc
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -25,6 +27,7 @@ from app.core.db import (WalCheckpointer, ensure_sqlite_directory, is_sqlite_fil
                          session_factory, upgrade_to_head)
 from app.core.faults import StorageFaultMiddleware
 from app.core.lifecycle import watch_master
+from app.core.stalls import stall_trace
 from app.api.openapi import plain_error_openapi
 from app.core.http import (BodyLimitMiddleware, DatabaseSlotsMiddleware, SecurityHeadersMiddleware,
                            SingleValuedHeadersMiddleware)
@@ -115,6 +118,24 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     return app
 
 
+def freeze_startup_objects() -> int:
+    """Move every object alive now out of the garbage collector's sight, once per process; returns how many.
+
+    Run when a server process starts serving (the lifespan). Python's full (generation-2)
+    collections walk every tracked object: ~230k after start-up (FastAPI, pydantic,
+    SQLAlchemy, the study), 100-170 ms with the GIL held, and every label in flight
+    waited: they were the 50 ms tail's largest bursts (bench/server.py --trace,
+    BENCHMARKS.md). Those objects live as long as the process, so the collector gains
+    nothing from them; afterwards it walks only what was made since. Start-up's garbage
+    is collected first so that none of it is kept for good. Once per process, so that a
+    process that builds many apps (the tests) collects and freezes once.
+    """
+    if gc.get_freeze_count() == 0:
+        gc.collect()
+        gc.freeze()
+    return gc.get_freeze_count()
+
+
 def _limit_worker_threads(n_threads: int):
     """Run at most ``n_threads`` sync endpoints/dependencies at once (anyio's default is 40).
 
@@ -127,11 +148,15 @@ def _limit_worker_threads(n_threads: int):
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         anyio.to_thread.current_default_thread_limiter().total_tokens = n_threads
+        freeze_startup_objects()
         stop_watch = watch_master()  # a worker of `serve --workers N` ends with its master
         writer = app.state.postgres_label_writer = PostgresLabelWriter.for_engine(app.state.engine)
+        loop_watch = asyncio.create_task(stall_trace.watch_loop()) if stall_trace is not None else None
         try:
             yield
         finally:
+            if loop_watch is not None:
+                loop_watch.cancel()
             app.state.postgres_label_writer = None
             if writer is not None:
                 await writer.close()

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import platform
 import secrets
@@ -53,10 +54,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the shared helpe
 
 import numpy as np  # noqa: E402
 
+from app.core.stalls import STALL_TRACE_ENV  # noqa: E402
 from pipeline.study import load_study  # noqa: E402
 from tests.live_server import ONE_ADDRESS_CROWD, LiveServer  # noqa: E402
 from tests.pg import ThrowawayPostgres  # noqa: E402
 from tests.participants import run_crowd  # noqa: E402
+
+#: a label slower than this (ms) misses the target; --trace explains each burst of them
+SLOW_MS = 50.0
+#: server events shorter than this (ms) are left out of a burst's explanation
+EVENT_MIN_MS = 2.0
 
 #: labels per session of the default study (15 for the paper's: 12 analysed, a practice, two catch)
 N_ACTIONS = len(load_study().shown_actions())
@@ -83,6 +90,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "on loopback, tests/pg.py); default sqlite")
     parser.add_argument("--workers", type=int, default=1,
                         help="server processes (clear-study serve --workers; above 1 needs --database postgres)")
+    parser.add_argument("--trace", action="store_true",
+                        help="the server records its stalls (app/core/stalls.py); each run then lists its slow "
+                             "steady labels (> SLOW_MS) in bursts, with the server events during each burst")
     parser.add_argument("--no-render", action="store_true", help="skip the cold render timing")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -207,6 +217,11 @@ def measure_crowd(server: LiveServer, concurrency: int, rounds: int, seed: int, 
         "steady_labels_per_s": len(steady) / window_s if window_s > 0 else float("nan"),
         "steady_p50_ms": float(np.percentile(steady, 50)) if steady else float("nan"),
         "steady_p99_ms": float(np.percentile(steady, 99)) if steady else float("nan"),
+        "steady_p999_ms": float(np.percentile(steady, 99.9)) if steady else float("nan"),
+        "steady_max_ms": max(steady, default=float("nan")),
+        "steady_slow": sorted((t - ms / 1000.0, t) for p in parts for ms, t in zip(p["puts_ms"], p["acks_at"])
+                              if window_start <= t <= window_end and ms > SLOW_MS),
+        "window": (window_start, window_end),
         "requests": sum(p["requests"] for p in parts),
         "server_cpu_ms": 1000.0 * server_cpu / max(sum(p["requests"] for p in parts), 1),
         "client_cpu_ms": 1000.0 * sum(p["cpu_s"] for p in parts) / max(sum(p["requests"] for p in parts), 1),
@@ -217,6 +232,50 @@ def measure_crowd(server: LiveServer, concurrency: int, rounds: int, seed: int, 
         "errors": sum(p["errors"] for p in parts),
         "error_kinds": sorted({e for p in parts for e in p["error_kinds"]}),
     }
+
+
+def slow_bursts(slow: list[tuple[float, float]]) -> list[tuple[float, float, int]]:
+    """(start, end, labels) of each burst: slow labels' request intervals (sent, acknowledged; s) that overlap."""
+    bursts: list[list] = []
+    for sent, acked in slow:
+        if bursts and sent <= bursts[-1][1]:
+            bursts[-1][1] = max(bursts[-1][1], acked)
+            bursts[-1][2] += 1
+        else:
+            bursts.append([sent, acked, 1])
+    return [tuple(b) for b in bursts]
+
+
+def read_trace(path: Path) -> list[dict]:
+    """The server's stall events (app/core/stalls.py), oldest first; [] without a trace file."""
+    if not path.exists():
+        return []
+    return sorted((json.loads(line) for line in path.read_text().splitlines() if line.strip()),
+                  key=lambda e: e["at"])
+
+
+def print_stalls(f: dict, events: list[dict]) -> None:
+    """Each burst of slow steady labels, with the server events (>= EVENT_MIN_MS) that overlap it.
+
+    Times are seconds since the steady window began; an event is ``kind[details] duration``.
+    """
+    start, end = f["window"]
+    events = [e for e in events if start - 1.0 <= e["at"] <= end]
+    for kind in sorted({e["kind"] for e in events}):
+        ms = [e["ms"] for e in events if e["kind"] == kind]
+        print(f"             trace {kind}: {len(ms)} events in the steady window, total {sum(ms):.0f} ms, "
+              f"max {max(ms):.1f} ms", flush=True)
+    for b_start, b_end, n in slow_bursts(f["steady_slow"]):
+        during = [e for e in events if e["ms"] >= EVENT_MIN_MS and e["at"] <= b_end
+                  and e["at"] + e["ms"] / 1000.0 >= b_start]
+        shown = "; ".join(f"{e['at'] - start:+.3f} {e['kind']}{_details(e)} {e['ms']:.1f} ms" for e in during[:8])
+        print(f"             slow burst {b_start - start:6.3f}-{b_end - start:6.3f} s: {n} labels > {SLOW_MS:.0f} ms"
+              f" | {shown or 'no server event'}", flush=True)
+
+
+def _details(event: dict) -> str:
+    details = ",".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "at", "ms"))
+    return f"[{details}]" if details else ""
 
 
 def cold_render_seconds(tmp_dir: Path) -> float | str:
@@ -244,6 +303,9 @@ def main(argv: list[str] | None = None) -> int:
                "ENVIRONMENT": "development", "SQLITE_SYNCHRONOUS": args.synchronous, **ONE_ADDRESS_CROWD}
         for name in ("DATABASE_URL", "MEDIA_DIR", "STUDY_FILE"):
             env[name] = ""
+        trace_path = tmp_dir / "stalls.jsonl"
+        if args.trace:
+            env[STALL_TRACE_ENV] = str(trace_path)
         database_cpu = None
         if args.database == "postgres":
             postgres = stack.enter_context(ThrowawayPostgres(durable=True))
@@ -265,13 +327,18 @@ def main(argv: list[str] | None = None) -> int:
                           f"{f['steady_s']:>3.0f} {f['steady_labels_per_s']:>9.0f} {f['steady_p50_ms']:>6.1f} "
                           f"{f['steady_p99_ms']:>6.1f} | {f['errors']:>6} | {f['server_cpu_ms']:>6.2f} "
                           f"{f['client_cpu_ms']:>8.2f} | {f['load_average']:>8.1f}", flush=True)
-                others = "  ".join(f"{op} {np.percentile(ms, 50):.1f}/{np.percentile(ms, 99):.1f}"
-                                   for op, ms in f["other_ms"].items() if ms)
-                database = ("" if database_cpu is None
-                            else f"  PostgreSQL CPU {f['database_cpu_ms']:.2f} ms/request;")
-                print(f"             {database}  other requests p50/p99 ms (all run): {others}", flush=True)
-                if f["error_kinds"]:
-                    print(f"             errors: {'; '.join(f['error_kinds'][:5])}", flush=True)
+                    others = "  ".join(f"{op} {np.percentile(ms, 50):.1f}/{np.percentile(ms, 99):.1f}"
+                                       for op, ms in f["other_ms"].items() if ms)
+                    database = ("" if database_cpu is None
+                                else f"  PostgreSQL CPU {f['database_cpu_ms']:.2f} ms/request;")
+                    print(f"             {database}  other requests p50/p99 ms (all run): {others}", flush=True)
+                    print(f"             steady tail: p99.9 {f['steady_p999_ms']:.1f} ms, "
+                          f"max {f['steady_max_ms']:.1f} ms, {len(f['steady_slow'])} labels > {SLOW_MS:.0f} ms in "
+                          f"{len(slow_bursts(f['steady_slow']))} bursts", flush=True)
+                    if args.trace:
+                        print_stalls(f, read_trace(trace_path))
+                    if f["error_kinds"]:
+                        print(f"             errors: {'; '.join(f['error_kinds'][:5])}", flush=True)
         if not args.no_render:
             cold = cold_render_seconds(tmp_dir)
             print(f"cold render of the four clips (640x480, 30 fps): "

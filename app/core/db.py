@@ -9,8 +9,10 @@ sleeps in 1-100 ms steps and would dominate the latency tail.
 
 from __future__ import annotations
 
+import itertools
 import sqlite3
 import threading
+import time
 import weakref
 from collections.abc import AsyncIterator, Iterator
 from contextlib import contextmanager, nullcontext
@@ -22,6 +24,8 @@ from sqlalchemy import Engine, create_engine, event, pool
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
+
+from app.core.stalls import traced
 
 MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
 
@@ -141,6 +145,10 @@ class PerSQLiteFile:
 
 #: seconds between WAL checkpoints of a served SQLite file
 CHECKPOINT_INTERVAL_S = 0.25
+#: a TRUNCATE checkpoint a reader made busy is tried again 2x this much later (s; doubling each time),
+#: for up to TRUNCATE_PATIENCE_S
+TRUNCATE_RETRY_S = 0.005
+TRUNCATE_PATIENCE_S = 2.0
 
 
 class WalCheckpointer:
@@ -157,7 +165,8 @@ class WalCheckpointer:
     writers go on, and when the file is still above ``bound_bytes`` a TRUNCATE checkpoint
     runs under this process's writer lock: it copies only the few frames written since,
     resets the log and cuts the file to 0 bytes; writers wait for it rather than in
-    SQLite's busy handler. It runs on this thread's own connection, outside the pool.
+    SQLite's busy handler, and it never waits for a reader while holding them (see _truncate).
+    It runs on this thread's own connection, outside the pool.
     """
 
     def __init__(self, engine: Engine, interval_s: float | None = None, *, bound_bytes: int = 16 * 2**20) -> None:
@@ -165,8 +174,9 @@ class WalCheckpointer:
         self._interval_s = CHECKPOINT_INTERVAL_S if interval_s is None else interval_s
         self._bound_bytes = bound_bytes
         self._wal_path = Path(f"{engine.url.database}-wal")
-        #: checkpoints that had to TRUNCATE (for the bench and the tests)
+        #: TRUNCATE checkpoints that cut the log, and those a reader made busy (for the bench and the tests)
         self.truncations = 0
+        self.busy_truncations = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sqlite-wal-checkpoint", daemon=True)
         self._thread.start()
@@ -179,7 +189,9 @@ class WalCheckpointer:
                 try:
                     if connection is None:  # opened here, so that a locked file at start-up is retried too
                         connection = open_sqlite_connection(self._engine, busy_timeout_ms=0)
-                    connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+                    with traced("checkpoint_passive") as details:
+                        details["busy"], details["log"], details["done"] = connection.execute(
+                            "PRAGMA wal_checkpoint(PASSIVE)").fetchone()
                     if self._wal_bytes() > self._bound_bytes:
                         self._truncate(connection)
                 except sqlite3.OperationalError:  # busy or locked: try again next time
@@ -195,15 +207,32 @@ class WalCheckpointer:
             return 0
 
     def _truncate(self, connection: sqlite3.Connection) -> None:
+        """TRUNCATE under this process's writer lock, never waiting there for a reader.
+
+        A reader still on the log makes the checkpoint busy: the lock is then released at
+        once, writers go on, and it tries again 2 x TRUNCATE_RETRY_S later (doubling each
+        time, at most the interval), for up to TRUNCATE_PATIENCE_S (then at the next
+        interval). Waiting under the lock instead (SQLite's busy handler, formerly up to
+        2 s) held every writer of the process for as long as the slowest reader; each
+        attempt now holds it only for the copy of the frames written since the PASSIVE
+        checkpoint just before, and two fsyncs.
+        """
         lock = write_lock(self._engine) or nullcontext()
-        with lock:  # this process's writers wait here rather than in SQLite's busy handler
-            connection.execute("PRAGMA busy_timeout=2000")  # readers of other processes: wait a little
-            try:
-                busy, _log, _done = connection.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
-            finally:
-                connection.execute("PRAGMA busy_timeout=0")
-        if not busy:
-            self.truncations += 1
+        deadline = time.monotonic() + TRUNCATE_PATIENCE_S
+        for attempt in itertools.count(1):
+            with traced("checkpoint_truncate", wal_bytes=self._wal_bytes(), attempt=attempt) as details:
+                with lock:  # this process's writers wait here rather than in SQLite's busy handler
+                    busy, details["log"], details["done"] = connection.execute(
+                        "PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+            if not busy:
+                self.truncations += 1
+                return
+            self.busy_truncations += 1
+            # backing off: against a long reader (another process's backup) each attempt's copy
+            # and fsyncs would otherwise hold the writers every few milliseconds
+            delay = min(TRUNCATE_RETRY_S * 2**attempt, self._interval_s)
+            if time.monotonic() > deadline or self._stop.wait(delay):
+                return
 
     def stop(self) -> None:
         self._stop.set()

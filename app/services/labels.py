@@ -26,6 +26,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.core.db import PerSQLiteFile, open_sqlite_connection, rollback, write_lock, write_transaction
+from app.core.stalls import traced
 from app.models import FINISHED, utcnow
 
 _SELECT = "SELECT id, label, revision FROM labels WHERE participant_id = :p AND clip = :c AND step = :s"
@@ -274,7 +275,7 @@ class SQLiteLabelWriter:
 
     def _transaction(self, group: list[LabelWrite]) -> list:
         conn = self._conn
-        with self._lock:
+        with self._lock, traced("label_group", size=len(group)):
             conn.execute("BEGIN IMMEDIATE")
             try:
                 outcomes = [self._save(conn, w) for w in group]

@@ -14,6 +14,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.core.db import PerSQLiteFile, open_sqlite_connection, rollback, write_lock, write_transaction
+from app.core.stalls import traced
 from app.core.security import check_submit_url, completion_code, new_session_token, pseudonym, token_hash
 from app.models import FINISHED, Label, Participant, PlaybackFailure, utcnow
 from app.services.labels import Unauthenticated
@@ -474,8 +475,9 @@ class SQLiteSessions:
                 except sqlite3.OperationalError:  # "database is locked": another process is writing
                     return None
                 try:
-                    outcome = work(conn)
-                    conn.execute("COMMIT")
+                    with traced("session_sql", work=work.__qualname__.split(".")[1]):
+                        outcome = work(conn)
+                        conn.execute("COMMIT")
                 except sqlite3.IntegrityError:  # another process created this participant: the ORM path resumes it
                     rollback(conn)
                     return None

@@ -183,3 +183,79 @@ def test_the_checkpointer_outlives_a_locked_database_at_start_up(tmp_path):
     finally:
         engine.dispose()
     assert not checkpointer._thread.is_alive()
+
+
+def _wal_bytes(db_path) -> int:
+    wal = db_path.with_name(db_path.name + "-wal")
+    return wal.stat().st_size if wal.exists() else 0
+
+
+def test_the_log_stays_bounded_while_writes_continue(tmp_path):
+    """Writes that never pause (under the writer lock, as the app's writers take it) never let a
+    PASSIVE checkpoint start the log over; the TRUNCATE above the bound cuts it back each time."""
+    import time
+
+    from app.core.db import WalCheckpointer, make_engine, open_sqlite_connection, write_lock
+
+    db_path = tmp_path / "busy.sqlite"
+    engine = make_engine(f"sqlite:///{db_path}")
+    writer = open_sqlite_connection(engine)
+    writer.execute("PRAGMA wal_autocheckpoint=0")
+    writer.execute("CREATE TABLE t (x BLOB)")
+    bound = 256 * 1024
+    checkpointer = WalCheckpointer(engine, interval_s=0.02, bound_bytes=bound)
+    sizes = []
+    try:
+        deadline = time.monotonic() + 1.5
+        while time.monotonic() < deadline:
+            with write_lock(engine):
+                writer.execute("INSERT INTO t VALUES (zeroblob(8000))")
+            sizes.append(_wal_bytes(db_path))
+            time.sleep(0.001)  # ~8 MB/s, more than 1,000 labels/s write (threading.Lock is not fair: no pause, no turn)
+        assert checkpointer.truncations >= 2
+        # the bound plus what was written in one interval (about 20 ms of inserts here)
+        assert max(sizes) < 4 * bound, max(sizes)
+    finally:
+        writer.close()
+        engine.dispose()
+
+
+def test_the_checkpointer_never_holds_the_writers_while_a_reader_is_on_the_log(tmp_path):
+    """A reader on the log makes the TRUNCATE busy. Waiting for it under the writer lock (SQLite's
+    busy handler, up to 2 s) held every writer of the process for as long as the reader read;
+    now the lock is given back at once, and the log is cut as soon as the reader is done."""
+    import time
+
+    from app.core.db import WalCheckpointer, make_engine, open_sqlite_connection, write_lock
+
+    db_path = tmp_path / "read.sqlite"
+    engine = make_engine(f"sqlite:///{db_path}")
+    writer = open_sqlite_connection(engine)
+    writer.execute("PRAGMA wal_autocheckpoint=0")
+    writer.execute("CREATE TABLE t (x BLOB)")
+    writer.execute("INSERT INTO t VALUES (zeroblob(400000))")  # the log is above the bound below
+    reader = open_sqlite_connection(engine)
+    reader.execute("BEGIN")
+    assert reader.execute("SELECT count(*) FROM t").fetchone() == (1,)  # a snapshot on the log, held
+    checkpointer = WalCheckpointer(engine, interval_s=0.02, bound_bytes=100_000)
+    lock = write_lock(engine)
+    waits = []
+    try:
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            started = time.perf_counter()
+            assert lock.acquire(timeout=1.0)
+            waits.append(time.perf_counter() - started)
+            lock.release()
+            time.sleep(0.005)
+        assert checkpointer.busy_truncations >= 2 and checkpointer.truncations == 0
+        assert max(waits) < 0.5, max(waits)  # each attempt holds the lock for milliseconds
+        reader.execute("COMMIT")
+        deadline = time.monotonic() + 10
+        while checkpointer.truncations == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert checkpointer.truncations >= 1 and _wal_bytes(db_path) < 100_000
+    finally:
+        reader.close()
+        writer.close()
+        engine.dispose()
