@@ -7,9 +7,9 @@ more than the database work itself (measured with cProfile on SQLite).
 
 On a SQLite file the label route uses ``SQLiteLabelWriter`` instead: the same upsert
 and event, group-committed by one writer thread on the raw sqlite3 connection. On
-PostgreSQL it uses ``PostgresLabelWriter``: one statement per label (token, state,
-revision cap, upsert and event together), group-committed on the event loop through
-psycopg's async connection in pipeline mode.
+PostgreSQL it uses ``PostgresLabelWriter``: one statement per group of labels (tokens,
+states, revision cap, upserts and events together), committed on the event loop through
+psycopg's async connection.
 """
 
 from __future__ import annotations
@@ -342,47 +342,59 @@ def sqlite_label_writer(engine: Engine) -> SQLiteLabelWriter | None:
 
 
 _FINISHED_SQL = ", ".join(f"'{status}'" for status in FINISHED)
-#: PostgreSQL: one label, one statement (psycopg placeholders). ``who`` finds the participant
-#: by token hash and share-locks its row: a completion (an UPDATE of the status) waits for
-#: this label's COMMIT, and a label after a committed completion sees the new status. The
-#: upsert writes only a label that differs from the stored one and is under the cap; the
-#: event is appended from what it wrote (an INSERT in WITH always runs to completion). The
-#: SELECT gives the status, the new revision (NULL when nothing was written) and the row as
-#: this statement's snapshot saw it, which tells a repeat from the cap.
-POSTGRES_SAVE = f"""
-WITH who AS (
-    SELECT id, status FROM participants WHERE token_hash = %(token)s AND study_id = %(study)s FOR SHARE
+#: PostgreSQL: a whole group of labels, one statement (psycopg placeholders; one array element per label,
+#: ``ord`` its place in the group). ``who`` finds the participants by token hash and share-locks their
+#: rows: a completion (an UPDATE of the status) waits for this statement's COMMIT, and a label after a
+#: committed completion sees the new status. The upsert writes only a label that differs from the stored
+#: one and is under the cap, in (participant, clip, step) order, so that two workers' groups take the
+#: row locks in the same order; the events are appended from what it wrote (an INSERT in WITH always runs
+#: to completion). The last SELECT gives, per label in group order, the status (NULL: no such token), the
+#: new revision (NULL when nothing was written) and the row as this statement's snapshot saw it, which
+#: tells a repeat from the cap. A group holds each (token, clip, step) at most once: ON CONFLICT DO UPDATE
+#: may not change one row twice.
+POSTGRES_SAVE_GROUP = f"""
+WITH input AS (
+    SELECT * FROM unnest(%(ord)s::int[], %(token)s::text[], %(clip)s::int[], %(step)s::int[], %(label)s::text[],
+                         %(ms)s::int[]) AS i(ord, token, clip, step, label, ms)
+), who AS (
+    SELECT id, status, token_hash FROM participants
+    WHERE token_hash = ANY(%(token)s::text[]) AND study_id = %(study)s FOR SHARE
 ), saved AS (
     INSERT INTO labels AS l (participant_id, clip, step, label, response_ms, revision, created_at, updated_at)
-    SELECT id, %(clip)s, %(step)s, %(label)s, %(ms)s, 1, %(now)s, %(now)s FROM who
-    WHERE status NOT IN ({_FINISHED_SQL})
+    SELECT who.id, i.clip, i.step, i.label, i.ms, 1, %(now)s, %(now)s FROM input i JOIN who ON who.token_hash = i.token
+    WHERE who.status NOT IN ({_FINISHED_SQL})
+    ORDER BY who.id, i.clip, i.step
     ON CONFLICT (participant_id, clip, step) DO UPDATE
         SET label = excluded.label, response_ms = excluded.response_ms, revision = l.revision + 1,
             updated_at = excluded.updated_at
         WHERE l.label <> excluded.label AND l.revision < %(max)s
-    RETURNING participant_id, revision
+    RETURNING participant_id, clip, step, label, response_ms, revision
 ), logged AS (
     INSERT INTO label_events (participant_id, clip, step, label, response_ms, revision, created_at)
-    SELECT participant_id, %(clip)s, %(step)s, %(label)s, %(ms)s, revision, %(now)s FROM saved
+    SELECT participant_id, clip, step, label, response_ms, revision, %(now)s FROM saved
 )
-SELECT who.status, (SELECT revision FROM saved), old.label, old.revision
-FROM who LEFT JOIN labels old ON old.participant_id = who.id AND old.clip = %(clip)s AND old.step = %(step)s
+SELECT who.status, s.revision, old.label, old.revision
+FROM input i
+LEFT JOIN who ON who.token_hash = i.token
+LEFT JOIN saved s ON s.participant_id = who.id AND s.clip = i.clip AND s.step = i.step
+LEFT JOIN labels old ON old.participant_id = who.id AND old.clip = i.clip AND old.step = i.step
+ORDER BY i.ord
 """
 #: statements one label may take before PostgresLabelWriter gives up (each retry follows a concurrent change)
 MAX_TRIES = 5
 
 
-def postgres_outcome(row: tuple | None, write: LabelWrite) -> int | Refusal | None:
-    """What one POSTGRES_SAVE row means: the revision, a refusal, or None (run it again).
+def postgres_outcome(row: tuple, write: LabelWrite) -> int | Refusal | None:
+    """What one POSTGRES_SAVE_GROUP row means: the revision, a refusal, or None (run it again).
 
     None when nothing was written and the snapshot does not say why: another transaction
     (the same participant's request on another worker) inserted or changed the row while
     the statement ran. A repeat and the cap are answered from the snapshot, which is
     consistent: nothing was written, so the request takes effect at the snapshot.
     """
-    if row is None:
-        return Unauthenticated()
     status, revision, stored_label, stored_revision = row
+    if status is None:
+        return Unauthenticated()
     if status in FINISHED:
         return SessionFinished()
     if revision is not None:
@@ -398,16 +410,18 @@ class PostgresLabelWriter:
     """Group commit for PostgreSQL on the event loop: one connection, one round trip and one COMMIT per group.
 
     Labels that arrive while a group commits wait and form the next group (up to
-    MAX_GROUP). A group is BEGIN, one POSTGRES_SAVE per label and COMMIT, sent together in
-    psycopg's pipeline mode, so it costs one round trip and one WAL flush whatever its
-    size. Each request's future is resolved only after COMMIT has returned (acknowledged
-    = committed). If the group fails, each label is tried alone, so one failing label
+    MAX_GROUP). A group is one POSTGRES_SAVE_GROUP statement in autocommit mode (its own
+    transaction), so it costs one round trip and one WAL flush whatever its size. Each
+    request's future is resolved only after that COMMIT has returned (acknowledged =
+    committed). If the group fails, each label is tried alone, so one failing label
     fails only its own request; a storage fault reaches the request as psycopg's error
     (StorageFaultMiddleware answers 503).
 
     Why: through FastAPI and the ORM a label was five sequential round trips made from
     the 4-thread pool (token, lock, write, event, COMMIT), 2.2 ms of worker CPU per
-    request, and 218-276 labels/s at p99 1.2-1.5 s with 2 workers on this machine.
+    request, and 218-276 labels/s at p99 1.2-1.5 s with 2 workers on this machine. One
+    statement per label in a pipelined transaction then spent most of the writer's CPU
+    in psycopg's pipeline, one command at a time; one statement per group sends one.
 
     The connection is made on first use by the loop that uses it; the app's lifespan
     makes one writer per served loop and closes it (``close``) at shutdown.
@@ -446,7 +460,7 @@ class PostgresLabelWriter:
         group: list[LabelWrite] = []
         try:
             while self._queue:
-                group = [self._queue.popleft() for _ in range(min(len(self._queue), MAX_GROUP))]
+                group = self._next_group()
                 outcomes = await self._commit_group(group)
                 again = []
                 for write, outcome in zip(group, outcomes):
@@ -466,6 +480,22 @@ class PostgresLabelWriter:
             raise
         finally:
             self._task = None
+
+    def _next_group(self) -> list[LabelWrite]:
+        """Up to MAX_GROUP queued writes, in arrival order, that one POSTGRES_SAVE_GROUP can take: each
+        (token, clip, step) once, one study and one revision cap. The others stay queued, in their order."""
+        group, keys, rest = [], set(), []
+        shared = (self._queue[0].study_id, self._queue[0].max_revisions)
+        while self._queue and len(group) < MAX_GROUP:
+            write = self._queue.popleft()
+            key = (write.token_hash, write.clip, write.step)
+            if key in keys or (write.study_id, write.max_revisions) != shared:
+                rest.append(write)
+                continue
+            keys.add(key)
+            group.append(write)
+        self._queue.extendleft(reversed(rest))
+        return group
 
     async def _commit_group(self, group: list[LabelWrite]) -> list:
         """Outcomes (see postgres_outcome) or exceptions, one per write."""
@@ -491,10 +521,10 @@ class PostgresLabelWriter:
         """
 
         async def work(conn) -> list:
-            async with conn.pipeline():
-                async with conn.transaction():  # its exit sends COMMIT and waits for every result
-                    cursors = [await conn.execute(POSTGRES_SAVE, _postgres_params(w)) for w in group]
-            return [await cursor.fetchone() for cursor in cursors]
+            # autocommit: one statement is one transaction, and its result is complete only with the
+            # ReadyForQuery that follows its COMMIT, so the rows come back once the group is committed
+            cursor = await conn.execute(POSTGRES_SAVE_GROUP, _postgres_params(group))
+            return await cursor.fetchall()
 
         rows = await self._connection.run(work)
         return [postgres_outcome(row, w) for row, w in zip(rows, group)]
@@ -547,9 +577,12 @@ class PostgresConnection:
                 self._conn = None
 
 
-def _postgres_params(w: LabelWrite) -> dict:
-    return {"token": w.token_hash, "study": w.study_id, "clip": w.clip, "step": w.step, "label": w.label,
-            "ms": w.response_ms, "max": w.max_revisions, "now": utcnow()}
+def _postgres_params(group: list[LabelWrite]) -> dict:
+    """POSTGRES_SAVE_GROUP's parameters: one array element per write (they share study and cap)."""
+    return {"ord": list(range(len(group))), "token": [w.token_hash for w in group], "clip": [w.clip for w in group],
+            "step": [w.step for w in group], "label": [w.label for w in group],
+            "ms": [w.response_ms for w in group], "study": group[0].study_id, "max": group[0].max_revisions,
+            "now": utcnow()}
 
 
 def _settle(future: asyncio.Future, outcome) -> None:

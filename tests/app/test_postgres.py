@@ -336,3 +336,29 @@ def test_the_writer_reconnects_when_its_connection_is_terminated(engine, partici
 
     assert run_writers(engine, 1, work) == (1, 1, 2)
     assert len(rows_for(engine, participant_id, LabelEvent)) == 3
+
+
+@on_postgres
+def test_one_group_statement_keeps_each_labels_own_answer(engine, participant_id, monkeypatch):
+    """Writes queued together: the same label twice goes to the next group (in order), an unknown token
+    is refused alone, a repeat is answered from the stored row, and the rest is one statement."""
+    transactions = []
+    real = PostgresLabelWriter._transaction
+
+    async def counted(self, group, **kwargs):
+        transactions.append([(w.clip, w.step, w.label) for w in group])
+        return await real(self, group, **kwargs)
+
+    monkeypatch.setattr(PostgresLabelWriter, "_transaction", counted)
+
+    async def work(writer):
+        await writer.save(write(3, 0, "bad"))
+        return await asyncio.gather(writer.save(write(0, 0, "good")), writer.save(write(0, 0, "bad")),
+                                    writer.save(write(1, 0, token="u" * 64)), writer.save(write(3, 0, "bad")),
+                                    writer.save(write(2, 0, "good")))
+
+    first, changed, unknown, repeat, other = run_writers(engine, 1, work)
+    assert (first, changed, repeat, other) == (1, 2, 1, 1) and isinstance(unknown, Unauthenticated)
+    assert transactions[1:] == [[(0, 0, "good"), (1, 0, "good"), (3, 0, "bad"), (2, 0, "good")], [(0, 0, "bad")]]
+    assert [(e.clip, e.label, e.revision) for e in rows_for(engine, participant_id, LabelEvent)] == [
+        (3, "bad", 1), (0, "good", 1), (2, "good", 1), (0, "bad", 2)]
