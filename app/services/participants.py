@@ -537,26 +537,29 @@ def _psycopg(sql: str) -> str:
 
 #: PostgresSessions' statements: SQLiteSessions' own where PostgreSQL reads them the same, and
 #: a row lock where SQLite's BEGIN IMMEDIATE already excludes every other writer
-#: the participant of this identity, locked, or a new one: (id, created, platform, status, clip_order, raw_ids,
-#: token_hash); no row when another worker inserted it concurrently (then this runs again and finds it).
-#: One statement, and no id drawn from the sequence for a resume: clip orders cycle by id (RunningStudy.order_for).
-_POSTGRES_FIND_OR_INSERT = """
+#: a new participant of this identity with its clip order, in one statement: (id, true, clip_order); or
+#: (id, false, NULL) when the identity has one (then a transaction resumes it); no row when another worker
+#: inserted it concurrently (then this runs again and finds it). The id is drawn only for a new participant,
+#: so resumes leave no gaps: clip orders cycle by id (``orders``: RunningStudy.clip_orders as stored).
+_POSTGRES_INSERT_NEW = """
 WITH found AS (
-    SELECT id, platform, status, clip_order, raw_ids, token_hash FROM participants
-    WHERE study_id = %(study)s AND pseudonym = %(pseudonym)s FOR UPDATE
+    SELECT id FROM participants WHERE study_id = %(study)s AND pseudonym = %(pseudonym)s
+), fresh AS (
+    SELECT nextval(pg_get_serial_sequence('participants', 'id'))::int AS id WHERE NOT EXISTS (SELECT FROM found)
 ), inserted AS (
-    INSERT INTO participants (study_id, study_digest, pseudonym, platform, token_hash, clip_order, status, raw_ids,
-                              created_at)
-    SELECT %(study)s, %(digest)s, %(pseudonym)s, %(platform)s, %(token_hash)s, '', 'started', %(raw_ids)s, %(now)s
-    WHERE NOT EXISTS (SELECT FROM found)
+    INSERT INTO participants (id, study_id, study_digest, pseudonym, platform, token_hash, clip_order, status,
+                              raw_ids, created_at)
+    SELECT id, %(study)s, %(digest)s, %(pseudonym)s, %(platform)s, %(token_hash)s,
+           (%(orders)s::text[])[(id - 1) %% cardinality(%(orders)s::text[]) + 1], 'started', %(raw_ids)s, %(now)s
+    FROM fresh
     ON CONFLICT (study_id, pseudonym) DO NOTHING
-    RETURNING id
+    RETURNING id, clip_order
 )
-SELECT id, true, NULL, 'started', NULL, NULL, NULL FROM inserted
+SELECT id, true, clip_order FROM inserted
 UNION ALL
-SELECT id, false, platform, status, clip_order, raw_ids, token_hash FROM found
+SELECT id, false, NULL FROM found
 """
-_POSTGRES_SET_ORDER = _psycopg(_SQLITE_SET_ORDER)
+_POSTGRES_BY_PSEUDONYM = _psycopg(_SQLITE_BY_PSEUDONYM) + " FOR UPDATE"
 _POSTGRES_SET_TOKEN = _psycopg(_SQLITE_SET_TOKEN)
 _POSTGRES_SET_TOKEN_AND_IDS = _psycopg(_SQLITE_SET_TOKEN_AND_IDS)
 _POSTGRES_LABELS = _psycopg(_SQLITE_LABELS)
@@ -579,12 +582,14 @@ class PostgresSessions:
     The same business rules as the ORM path and SQLiteSessions (session_request,
     resumed_raw_ids, completion_of, progress_body), the same statements where the
     dialects allow, on one psycopg async connection per worker (labels.PostgresConnection:
-    one transaction at a time, replaced once if PostgreSQL broke it). Each request is one
-    transaction of two round trips (pipeline mode); GET /api/session is one statement.
+    one transaction at a time, replaced once if PostgreSQL broke it). A new participant is
+    one statement; a resume and a completion are one transaction each; GET /api/session is
+    one statement. No pipeline mode: for these few statements it cost twice the CPU of
+    plain round trips (0.38-0.53 against 0.26 ms per completion, measured on this machine).
 
     Why: through the ORM in a worker thread a session start or completion was about
     seven round trips, each a GIL hand-off between the thread and the event loop; a
-    profile of 2 workers at 200 participants put 35 % of the workers' samples there.
+    profile of 2 workers at 200 participants put 35-49 % of the workers' samples there.
     """
 
     def __init__(self, conninfo: str) -> None:
@@ -608,36 +613,45 @@ class PostgresSessions:
 
         async def work(conn) -> tuple[dict, bool]:
             params = {"study": rs.study.id, "digest": rs.digest, "pseudonym": request.pseudonym, "platform": platform,
-                      "token_hash": request.token_hash, "raw_ids": Json(request.raw_ids), "now": utcnow()}
-            async with conn.pipeline(), conn.transaction():
-                for _attempt in range(2):
-                    row = await (await conn.execute(_POSTGRES_FIND_OR_INSERT, params)).fetchone()
-                    if row is not None:
-                        break
-                else:
-                    raise SessionConflict("this participant is being created by another request; try again")
-                participant_id, inserted, stored_platform, status, order, raw_ids, stored_token_hash = row
-                if inserted:
-                    order = clip_order_text(rs, participant_id)
-                    await conn.execute(_POSTGRES_SET_ORDER, (order, participant_id))
-                    return {**progress_body(rs, request.pseudonym, "started", order, []),
-                            "token": request.token}, True
-                if stored_token_hash == request.token_hash:
-                    # this request's own start, committed before the connection broke (PostgresConnection.run's retry)
-                    created = True
-                else:
-                    created = False
-                    resumed = resumed_raw_ids(status, stored_platform, raw_ids, stored_token_hash, request)
-                    if resumed is None:
-                        await conn.execute(_POSTGRES_SET_TOKEN, (request.token_hash, participant_id))
-                    else:
-                        await conn.execute(_POSTGRES_SET_TOKEN_AND_IDS,
-                                           (request.token_hash, Json(resumed), participant_id))
-                labels = await conn.execute(_POSTGRES_LABELS, (participant_id,))
-                body = progress_body(rs, request.pseudonym, status, order, label_dicts(await labels.fetchall()))
-                return {**body, "token": request.token}, created
+                      "token_hash": request.token_hash, "orders": self._orders(rs), "raw_ids": Json(request.raw_ids),
+                      "now": utcnow()}
+            for _attempt in range(2):
+                row = await (await conn.execute(_POSTGRES_INSERT_NEW, params)).fetchone()
+                if row is not None:
+                    break
+            else:
+                raise SessionConflict("this participant is being created by another request; try again")
+            if row[1]:
+                return {**progress_body(rs, request.pseudonym, "started", row[2], []), "token": request.token}, True
+            return await self._resume(conn, rs, request)
 
         return await self._connection.run(work)
+
+    async def _resume(self, conn, rs: RunningStudy, request: SessionRequest) -> tuple[dict, bool]:
+        """start's answer for an identity that has a participant: one transaction, its row locked."""
+        from psycopg.types.json import Json
+
+        async with conn.transaction():
+            row = await (await conn.execute(_POSTGRES_BY_PSEUDONYM, (rs.study.id, request.pseudonym))).fetchone()
+            if row is None:  # removed since
+                raise SessionConflict("this participant is being created by another request; try again")
+            participant_id, stored_platform, status, order, raw_ids, stored_token_hash = row
+            # the same token: this request's own start, committed before the connection broke
+            # (PostgresConnection.run's retry)
+            created = stored_token_hash == request.token_hash
+            if not created:
+                resumed = resumed_raw_ids(status, stored_platform, raw_ids, stored_token_hash, request)
+                if resumed is None:
+                    await conn.execute(_POSTGRES_SET_TOKEN, (request.token_hash, participant_id))
+                else:
+                    await conn.execute(_POSTGRES_SET_TOKEN_AND_IDS, (request.token_hash, Json(resumed), participant_id))
+            labels = label_dicts(await (await conn.execute(_POSTGRES_LABELS, (participant_id,))).fetchall())
+        return {**progress_body(rs, request.pseudonym, status, order, labels), "token": request.token}, created
+
+    @staticmethod
+    def _orders(rs: RunningStudy) -> list[str]:
+        """The study's clip orders as clip_order_text stores them, by (arrival - 1) % their number."""
+        return [clip_order_text(rs, arrival) for arrival in range(1, len(rs.clip_orders) + 1)]
 
     async def progress(self, rs: RunningStudy, token: str | None) -> dict:
         """The GET /api/session body; Unauthenticated without a participant."""
@@ -662,7 +676,7 @@ class PostgresSessions:
             raise Unauthenticated()
 
         async def work(conn) -> dict:
-            async with conn.pipeline(), conn.transaction():
+            async with conn.transaction():
                 row = await (await conn.execute(_POSTGRES_COMPLETING, (token_hash(token), rs.study.id))).fetchone()
                 if row is None:
                     raise Unauthenticated()
