@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import asyncio
 
+import psycopg
 import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
+from app.core.faults import RETRY_AFTER_S, STORAGE_FAULT_DETAIL
 from app.core.security import token_hash
 from app.models import Label, LabelEvent, Participant
-from app.services.labels import LabelWrite, PostgresLabelWriter, SessionFinished
+from app.services.labels import LabelWrite, PostgresConnection, PostgresLabelWriter, SessionFinished
 from app.services.participants import (STARTED_ELSEWHERE, PostgresSessions, SessionConflict, complete_session,
                                        current_participant, start_session)
 from tests.app.utils.participants import every_action, label_all, mturk_ids, start_participant
@@ -184,3 +186,22 @@ def test_the_sql_path_gives_the_orm_paths_bodies(app, client):
     assert run_workers(app, 1, lambda sessions: sessions.complete(rs, orm_token)) == orm_done
     with Session(app.state.engine) as db:
         assert complete_session(db, rs, current_participant(db, rs, sql_started["token"])) == sql_done
+
+
+@on_postgres
+def test_a_full_disk_at_a_session_start_or_completion_is_a_503(client, monkeypatch):
+    session = start_participant(client)
+    label_all(client, session)
+
+    async def disk_full(self, work):
+        raise psycopg.errors.DiskFull("could not extend file: No space left on device")
+
+    monkeypatch.setattr(PostgresConnection, "run", disk_full)
+    for response in (client.post("/api/sessions", json={"platform": "mturk", "consent": True,
+                                                        **mturk_ids("W9", "A9")}),
+                     client.post("/api/complete", headers=session["headers"])):
+        assert response.status_code == 503 and response.headers["retry-after"] == str(RETRY_AFTER_S)
+        assert response.json() == {"detail": STORAGE_FAULT_DETAIL}
+    monkeypatch.undo()
+    assert client.post("/api/complete", headers=session["headers"]).json()["status"] == "completed"
+    assert [p.pseudonym for p in participants(client.app)] == [session["participant"]]

@@ -47,8 +47,7 @@ class SessionRoute(APIRoute):
         state = scope["app"].state
         sessions = sqlite_sessions(state.engine)
         postgres = state.postgres_sessions
-        if (self.name, scope["method"]) not in FAST_PATHS or (sessions is None and postgres is None
-                                                               and not _on_postgres(state)):
+        if (self.name, scope["method"]) not in FAST_PATHS or (sessions is None and not _on_postgres(state)):
             return await super().handle(scope, receive, send)
         rs: RunningStudy = state.running_study
         token, content_type = token_and_content_type(scope)
@@ -94,7 +93,7 @@ class SessionRoute(APIRoute):
         sessions = sqlite_sessions(state.engine)
         postgres = state.postgres_sessions
         if (request is None or (token is not None and len(token) > 128)
-                or (sessions is None and postgres is None and not _on_postgres(state))):
+                or (sessions is None and not _on_postgres(state))):
             return await super().handle(scope, replay_receive(body, None, receive), send)
         rs: RunningStudy = state.running_study
         try:
