@@ -35,7 +35,7 @@ _WRITE_LOCKS: dict[int, threading.Lock] = {}
 #: PostgreSQL's are shared with other workers and the server's max_connections.
 SQLITE_POOL = (16, 240)
 POSTGRES_POOL = (10, 20)
-#: bytes SQLite leaves of a -wal file when it starts it over (journal_size_limit)
+#: a -wal file larger than this is cut to 0 bytes once writes pause (WalCheckpointer)
 WAL_KEEP_BYTES = 4 * 2**20
 #: the ``synchronous`` setting each SQLite engine's connections get (for open_sqlite_connection)
 _SQLITE_SYNCHRONOUS: weakref.WeakKeyDictionary[Engine, str] = weakref.WeakKeyDictionary()
@@ -82,7 +82,9 @@ def _apply_sqlite_pragmas(dbapi_connection, synchronous: str, *, busy_timeout_ms
     cursor.execute(f"PRAGMA synchronous={synchronous}")
     cursor.execute(f"PRAGMA busy_timeout={int(busy_timeout_ms)}")
     cursor.execute("PRAGMA foreign_keys=ON")
-    cursor.execute(f"PRAGMA journal_size_limit={WAL_KEEP_BYTES}")
+    # a log that starts over keeps its size: cutting it is left to WalCheckpointer, when writes
+    # pause, and never happens in a COMMIT (which would free its blocks with the writer lock held)
+    cursor.execute("PRAGMA journal_size_limit=-1")
     cursor.close()
 
 
@@ -145,10 +147,13 @@ class PerSQLiteFile:
 
 #: seconds between WAL checkpoints of a served SQLite file
 CHECKPOINT_INTERVAL_S = 0.25
-#: a TRUNCATE checkpoint a reader made busy is tried again 2x this much later (s; doubling each time),
-#: for up to TRUNCATE_PATIENCE_S
-TRUNCATE_RETRY_S = 0.005
-TRUNCATE_PATIENCE_S = 2.0
+#: a RESTART checkpoint a reader made busy is tried again 2x this much later (s; doubling each time),
+#: for up to RESTART_PATIENCE_S
+RESTART_RETRY_S = 0.005
+RESTART_PATIENCE_S = 2.0
+#: bytes of a -wal frame beyond its page, and of the file's header (sqlite.org/fileformat2.html#walformat)
+WAL_FRAME_HEADER = 24
+WAL_HEADER = 32
 
 
 class WalCheckpointer:
@@ -162,10 +167,17 @@ class WalCheckpointer:
     checkpoint has copied *everything* before the next write, which under continuous
     writes never happens (bench/wal.py: 20 MB/s of growth with a PASSIVE checkpoint every
     second). So every ``interval_s`` a PASSIVE checkpoint copies what it can while
-    writers go on, and when the file is still above ``bound_bytes`` a TRUNCATE checkpoint
-    runs under this process's writer lock: it copies only the few frames written since,
-    resets the log and cuts the file to 0 bytes; writers wait for it rather than in
-    SQLite's busy handler, and it never waits for a reader while holding them (see _truncate).
+    writers go on, and when the log holds more than ``bound_bytes`` of frames a RESTART
+    checkpoint runs under this process's writer lock: it copies only the few frames
+    written since and makes the next writer start the log over from its beginning, so
+    the file is written again in place and never grows past the bound plus one
+    interval's writes. Writers wait for it rather than in SQLite's busy handler, and it
+    never waits for a reader while holding them (see _restart).
+
+    The file is cut (TRUNCATE, to 0 bytes) only when writes have paused for an interval
+    (see _cut): cutting 20 MB of log freed its blocks for 12-19 ms (ext4 here), which,
+    under the writer lock, every label in flight waited for. Connections therefore keep
+    a reset log at its size (``journal_size_limit=-1``) rather than cut it as they commit.
     It runs on this thread's own connection, outside the pool.
     """
 
@@ -174,9 +186,11 @@ class WalCheckpointer:
         self._interval_s = CHECKPOINT_INTERVAL_S if interval_s is None else interval_s
         self._bound_bytes = bound_bytes
         self._wal_path = Path(f"{engine.url.database}-wal")
-        #: TRUNCATE checkpoints that cut the log, and those a reader made busy (for the bench and the tests)
+        #: for the bench and the tests: RESTART checkpoints that reset the log, those a reader made
+        #: busy, and TRUNCATE checkpoints that cut the file while writes paused
+        self.restarts = 0
+        self.busy_restarts = 0
         self.truncations = 0
-        self.busy_truncations = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sqlite-wal-checkpoint", daemon=True)
         self._thread.start()
@@ -184,16 +198,23 @@ class WalCheckpointer:
 
     def _run(self) -> None:
         connection: sqlite3.Connection | None = None
+        frame_bytes = 0
+        last: tuple[int, int] | None = None
         try:
             while not self._stop.wait(self._interval_s):
                 try:
                     if connection is None:  # opened here, so that a locked file at start-up is retried too
                         connection = open_sqlite_connection(self._engine, busy_timeout_ms=0)
+                        frame_bytes = connection.execute("PRAGMA page_size").fetchone()[0] + WAL_FRAME_HEADER
                     with traced("checkpoint_passive") as details:
-                        details["busy"], details["log"], details["done"] = connection.execute(
-                            "PRAGMA wal_checkpoint(PASSIVE)").fetchone()
-                    if self._wal_bytes() > self._bound_bytes:
-                        self._truncate(connection)
+                        _busy, log, done = connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+                        details.update(busy=_busy, log=log, done=done)
+                    if (log, done) == last and log == done:  # nothing written for an interval, all copied
+                        if self._wal_bytes() > WAL_KEEP_BYTES:
+                            self._cut(connection)
+                    elif WAL_HEADER + log * frame_bytes > self._bound_bytes:
+                        self._restart(connection)
+                    last = (log, done)
                 except sqlite3.OperationalError:  # busy or locked: try again next time
                     pass
         finally:
@@ -206,33 +227,41 @@ class WalCheckpointer:
         except OSError:
             return 0
 
-    def _truncate(self, connection: sqlite3.Connection) -> None:
-        """TRUNCATE under this process's writer lock, never waiting there for a reader.
+    def _restart(self, connection: sqlite3.Connection) -> None:
+        """RESTART under this process's writer lock, never waiting there for a reader.
 
         A reader still on the log makes the checkpoint busy: the lock is then released at
-        once, writers go on, and it tries again 2 x TRUNCATE_RETRY_S later (doubling each
-        time, at most the interval), for up to TRUNCATE_PATIENCE_S (then at the next
+        once, writers go on, and it tries again 2 x RESTART_RETRY_S later (doubling each
+        time, at most the interval), for up to RESTART_PATIENCE_S (then at the next
         interval). Waiting under the lock instead (SQLite's busy handler, formerly up to
         2 s) held every writer of the process for as long as the slowest reader; each
         attempt now holds it only for the copy of the frames written since the PASSIVE
         checkpoint just before, and two fsyncs.
         """
         lock = write_lock(self._engine) or nullcontext()
-        deadline = time.monotonic() + TRUNCATE_PATIENCE_S
+        deadline = time.monotonic() + RESTART_PATIENCE_S
         for attempt in itertools.count(1):
-            with traced("checkpoint_truncate", wal_bytes=self._wal_bytes(), attempt=attempt) as details:
+            with traced("checkpoint_restart", attempt=attempt) as details:
                 with lock:  # this process's writers wait here rather than in SQLite's busy handler
                     busy, details["log"], details["done"] = connection.execute(
-                        "PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+                        "PRAGMA wal_checkpoint(RESTART)").fetchone()
             if not busy:
-                self.truncations += 1
+                self.restarts += 1
                 return
-            self.busy_truncations += 1
+            self.busy_restarts += 1
             # backing off: against a long reader (another process's backup) each attempt's copy
             # and fsyncs would otherwise hold the writers every few milliseconds
-            delay = min(TRUNCATE_RETRY_S * 2**attempt, self._interval_s)
+            delay = min(RESTART_RETRY_S * 2**attempt, self._interval_s)
             if time.monotonic() > deadline or self._stop.wait(delay):
                 return
+
+    def _cut(self, connection: sqlite3.Connection) -> None:
+        """TRUNCATE the log to 0 bytes under the writer lock, once: busy (a reader) means next time."""
+        lock = write_lock(self._engine) or nullcontext()
+        with lock, traced("checkpoint_truncate", wal_bytes=self._wal_bytes()) as details:
+            busy, details["log"], details["done"] = connection.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        if not busy:
+            self.truncations += 1
 
     def stop(self) -> None:
         self._stop.set()

@@ -192,10 +192,10 @@ def _wal_bytes(db_path) -> int:
 
 def test_the_log_stays_bounded_while_writes_continue(tmp_path):
     """Writes that never pause (under the writer lock, as the app's writers take it) never let a
-    PASSIVE checkpoint start the log over; the TRUNCATE above the bound cuts it back each time."""
+    PASSIVE checkpoint start the log over; the RESTART above the bound does, each time."""
     import time
 
-    from app.core.db import WalCheckpointer, make_engine, open_sqlite_connection, write_lock
+    from app.core.db import WAL_KEEP_BYTES, WalCheckpointer, make_engine, open_sqlite_connection, write_lock
 
     db_path = tmp_path / "busy.sqlite"
     engine = make_engine(f"sqlite:///{db_path}")
@@ -212,9 +212,17 @@ def test_the_log_stays_bounded_while_writes_continue(tmp_path):
                 writer.execute("INSERT INTO t VALUES (zeroblob(8000))")
             sizes.append(_wal_bytes(db_path))
             time.sleep(0.001)  # ~8 MB/s, more than 1,000 labels/s write (threading.Lock is not fair: no pause, no turn)
-        assert checkpointer.truncations >= 2
+        assert checkpointer.restarts >= 2
         # the bound plus what was written in one interval (about 20 ms of inserts here)
         assert max(sizes) < 4 * bound, max(sizes)
+        assert checkpointer.truncations == 0  # never cut while writes go on: the log starts over in place
+        with write_lock(engine):  # one last large write, then a pause: the file is cut to 0 bytes
+            writer.execute("INSERT INTO t VALUES (zeroblob(5000000))")
+        assert _wal_bytes(db_path) > WAL_KEEP_BYTES
+        deadline = time.monotonic() + 10
+        while checkpointer.truncations == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert checkpointer.truncations == 1 and _wal_bytes(db_path) == 0  # cut once the writes paused
     finally:
         writer.close()
         engine.dispose()
@@ -223,7 +231,7 @@ def test_the_log_stays_bounded_while_writes_continue(tmp_path):
 def test_the_checkpointer_never_holds_the_writers_while_a_reader_is_on_the_log(tmp_path):
     """A reader on the log makes the TRUNCATE busy. Waiting for it under the writer lock (SQLite's
     busy handler, up to 2 s) held every writer of the process for as long as the reader read;
-    now the lock is given back at once, and the log is cut as soon as the reader is done."""
+    now the lock is given back at once, and the log starts over as soon as the reader is done."""
     import time
 
     from app.core.db import WalCheckpointer, make_engine, open_sqlite_connection, write_lock
@@ -248,13 +256,15 @@ def test_the_checkpointer_never_holds_the_writers_while_a_reader_is_on_the_log(t
             waits.append(time.perf_counter() - started)
             lock.release()
             time.sleep(0.005)
-        assert checkpointer.busy_truncations >= 2 and checkpointer.truncations == 0
+        assert checkpointer.busy_restarts >= 2 and checkpointer.restarts == 0
         assert max(waits) < 0.5, max(waits)  # each attempt holds the lock for milliseconds
         reader.execute("COMMIT")
         deadline = time.monotonic() + 10
-        while checkpointer.truncations == 0 and time.monotonic() < deadline:
+        while checkpointer.restarts == 0 and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert checkpointer.truncations >= 1 and _wal_bytes(db_path) < 100_000
+        assert checkpointer.restarts >= 1
+        writer.execute("INSERT INTO t VALUES (zeroblob(1000))")  # the first write after the restart ...
+        assert writer.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()[1] < 10  # ... starts the log over
     finally:
         reader.close()
         writer.close()
