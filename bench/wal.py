@@ -4,9 +4,12 @@ One server process (`clear-study serve`, SQLite in a temp DATA_DIR, placeholder 
 closed-loop participants (tests/participants.py, no pause) take complete sessions for
 ``--seconds`` (default 60), so the server writes sessions and labels as fast as it can.
 A sampler reads the size of the ``-wal`` file every 100 ms from the first write on. The
-figures: the largest size seen, the median, how many times the file was cut back, the
-writes done (labels and sessions committed) and the server's WAL_BOUND_MB. Exit code 1
-if the file ever exceeded twice the bound (the bound plus one checkpoint interval of writes).
+figures: the largest size seen, the median, how many times the file was cut back, its size
+1 s after the writes stopped, the writes done (labels and sessions committed) and the
+server's WAL_BOUND_MB. While writes continue the server starts the log over in place
+(a RESTART checkpoint), so the file stays at about the bound rather than being cut; it is
+cut to 0 bytes once writes pause. Exit code 1 if the file ever exceeded twice the bound
+(the bound plus one checkpoint interval of writes).
 
     .venv/bin/python bench/wal.py                  # 60 s, 100 concurrent participants
     .venv/bin/python bench/wal.py --seconds 10 --concurrency 20
@@ -70,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
         sizes: list[int] = []
         stop = threading.Event()
         with LiveServer(Path(tmp) / "server.log", env) as server:
-            sampler = threading.Thread(target=sample_wal, args=(Path(f"{db_path}-wal"), stop, sizes), daemon=True)
+            wal_path = Path(f"{db_path}-wal")
+            sampler = threading.Thread(target=sample_wal, args=(wal_path, stop, sizes), daemon=True)
 
             async def write_for(seconds: float) -> list:
                 sampler.start()
@@ -84,10 +88,12 @@ def run(args: argparse.Namespace) -> int:
                 except asyncio.CancelledError:
                     pass
                 stop.set()
+                await asyncio.sleep(1.0)  # a pause in writes: the checkpointer cuts the file
+                return wal_path.stat().st_size if wal_path.exists() else 0
 
             t0 = time.perf_counter()
-            asyncio.run(write_for(args.seconds))
-            wrote_s = time.perf_counter() - t0
+            after_pause = asyncio.run(write_for(args.seconds))
+            wrote_s = time.perf_counter() - t0 - 1.0
         with sqlite3.connect(db_path) as conn:
             labels = conn.execute("SELECT count(*) FROM label_events").fetchone()[0]
             sessions = conn.execute("SELECT count(*) FROM participants").fetchone()[0]
@@ -101,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"WAL under writes: {wrote_s:.1f} s of writes, {args.concurrency} closed-loop participants, "
           f"{sessions} sessions + {labels} label writes committed ({labels / wrote_s:.0f} labels/s)")
     print(f"  -wal size: max {mb.max():.1f} MB, median {np.median(mb):.1f} MB, p99 {np.percentile(mb, 99):.1f} MB "
-          f"over {len(mb)} samples (every 100 ms); cut back {cuts} times; bound WAL_BOUND_MB={args.wal_bound_mb}")
+          f"over {len(mb)} samples (every 100 ms); cut back {cuts} times; bound WAL_BOUND_MB={args.wal_bound_mb}; "
+          f"{after_pause / 2**20:.1f} MB 1 s after the writes stopped")
     print(f"  database at the end: {db_bytes / 2**20:.1f} MB; whole command wall time {wall:.1f} s; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"  versions: python {platform.python_version()}, sqlite {sqlite3.sqlite_version}, "

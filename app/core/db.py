@@ -35,7 +35,7 @@ _WRITE_LOCKS: dict[int, threading.Lock] = {}
 #: PostgreSQL's are shared with other workers and the server's max_connections.
 SQLITE_POOL = (16, 240)
 POSTGRES_POOL = (10, 20)
-#: a -wal file larger than this is cut to 0 bytes once writes pause (WalCheckpointer)
+#: a -wal file larger than this (or than the bound, if less) is cut to 0 bytes once writes pause (WalCheckpointer)
 WAL_KEEP_BYTES = 4 * 2**20
 #: the ``synchronous`` setting each SQLite engine's connections get (for open_sqlite_connection)
 _SQLITE_SYNCHRONOUS: weakref.WeakKeyDictionary[Engine, str] = weakref.WeakKeyDictionary()
@@ -191,10 +191,28 @@ class WalCheckpointer:
         self.restarts = 0
         self.busy_restarts = 0
         self.truncations = 0
+        self._start_empty()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sqlite-wal-checkpoint", daemon=True)
         self._thread.start()
         event.listen(engine, "engine_disposed", lambda _engine: self.stop())
+
+    def _start_empty(self) -> None:
+        """Cut the log start-up wrote (migrations: ~2 MB) before serving, when nobody waits for it.
+
+        Otherwise it would stay that size: a log that starts over keeps its file. Busy or
+        locked (another process at work): left to the checkpoints that follow.
+        """
+        try:
+            connection = open_sqlite_connection(self._engine, busy_timeout_ms=0)
+        except sqlite3.OperationalError:
+            return
+        try:
+            connection.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        except sqlite3.OperationalError:
+            pass
+        finally:
+            connection.close()
 
     def _run(self) -> None:
         connection: sqlite3.Connection | None = None
@@ -210,7 +228,7 @@ class WalCheckpointer:
                         _busy, log, done = connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
                         details.update(busy=_busy, log=log, done=done)
                     if (log, done) == last and log == done:  # nothing written for an interval, all copied
-                        if self._wal_bytes() > WAL_KEEP_BYTES:
+                        if self._wal_bytes() > min(WAL_KEEP_BYTES, self._bound_bytes):
                             self._cut(connection)
                     elif WAL_HEADER + log * frame_bytes > self._bound_bytes:
                         self._restart(connection)
