@@ -77,7 +77,8 @@ class Settings(BaseSettings):
     MAX_REVISIONS: int = Field(default=20, ge=1, le=10_000,
                                description="the most revisions one label may reach (the first answer is 1); then 409")
     WAL_BOUND_MB: int = Field(default=16, ge=1,
-                              description="a SQLite -wal file above this is checkpointed and cut to 0 (checked 4 times a second)")
+                              description="a SQLite -wal log above this is checkpointed and started over in place "
+                                          "(checked 4 times a second; the file is cut to 0 when writes pause)")
     VIDEO_WIDTH: int = Field(default=640, ge=64, le=3840, description="width in pixels of the videos serve renders")
     VIDEO_HEIGHT: int = Field(default=480, ge=48, le=2160, description="height in pixels of the videos serve renders")
     VIDEO_FPS: int = Field(default=30, ge=5, le=120, description="frames per second of the videos serve renders")
