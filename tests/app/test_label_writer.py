@@ -215,13 +215,14 @@ def test_the_log_stays_bounded_while_writes_continue(tmp_path):
         assert checkpointer.restarts >= 2  # the log started over in place, under the writer lock
         # the bound plus what was written in one interval (about 20 ms of inserts here)
         assert max(sizes) < 4 * bound, max(sizes)
+        cuts = checkpointer.truncations  # a pause of one interval under load may have cut it already
         with write_lock(engine):  # one last large write, then a pause: the file is cut to 0 bytes
             writer.execute("INSERT INTO t VALUES (zeroblob(5000000))")
         assert _wal_bytes(db_path) > WAL_KEEP_BYTES
         deadline = time.monotonic() + 10
-        while checkpointer.truncations == 0 and time.monotonic() < deadline:
+        while checkpointer.truncations == cuts and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert checkpointer.truncations >= 1 and _wal_bytes(db_path) == 0  # cut once the writes paused
+        assert checkpointer.truncations > cuts and _wal_bytes(db_path) == 0  # cut once the writes paused
     finally:
         writer.close()
         engine.dispose()
