@@ -132,6 +132,7 @@ def _limit_worker_threads(n_threads: int):
         try:
             yield
         finally:
+            app.state.dashboard.close()  # its worker process ends with the server
             app.state.postgres_label_writer = None
             if writer is not None:
                 await writer.close()

@@ -8,8 +8,12 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import multiprocessing.connection
 import os
+import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 from sqlalchemy import case, func, select
@@ -207,16 +211,14 @@ class CrowdQuality:
         study = self._rs.study
         shown = study.shown_actions()
         return {
+            "ids": np.array(self.ids_, dtype=np.int64)[rows], "order": self.order_[rows],
+            "n_orders": len(self._rs.clip_orders),
             "labels": self.labels_[rows], "response_ms": self.response_ms_[rows],
             "action_role": np.array([ROLE_CODES[a.role] for a in shown], dtype=np.int64),
             "action_expected": np.array([1 if a.told_good else -1 for a in shown], dtype=np.int64),
             "comprehension_attempts": self.attempts_[rows], "comprehension_passed": self.passed_[rows],
             "time_on_task_s": self.time_on_task_s_[rows], "has_comprehension": study.checks.comprehension is not None,
         }
-
-    def report(self, rows: np.ndarray) -> QualityReport:
-        """Every flag of the participants ``rows``, compared with one another."""
-        return report_of(self.quality_inputs(rows), self._rs.study.checks.quality)
 
     def main_labels(self, rows: np.ndarray) -> np.ndarray:
         """``(len(rows), n_analysed)`` int8: a copy of these participants' labels of the analysed actions."""
@@ -226,17 +228,6 @@ class CrowdQuality:
     def reliability(self, rows: np.ndarray) -> np.ndarray:
         """``(len(rows), n_analysed)``: reliability_matrix of these participants over the analysed actions."""
         return reliability_of(self.main_labels(rows))
-
-    def order_counts(self, rows: np.ndarray) -> np.ndarray:
-        """Participants per viewing order of rs.clip_orders."""
-        order = self.order_[rows]
-        return np.bincount(order[order >= 0], minlength=len(self._rs.clip_orders))
-
-    def answer_times(self, rows: np.ndarray) -> np.ndarray:
-        """Response times (ms) of every answer of these participants except practice ones."""
-        timed = [j for j, a in enumerate(self._rs.study.shown_actions()) if a.role != "practice"]
-        labels, ms = self.labels_[rows][:, timed], self.response_ms_[rows][:, timed]
-        return ms[labels != UNANSWERED].astype(float)
 
 
 def agreement_of(matrix: np.ndarray) -> Agreement:
@@ -273,36 +264,90 @@ def agreement_of_labels(main_labels: np.ndarray) -> Agreement:
     return agreement_of(reliability_of(main_labels))
 
 
-def in_a_child_process(function, *args, timeout_s: float = 600.0):
-    """``function(*args)`` computed in a spawned process at nice 19, so that its CPU neither holds this
-    process's GIL nor outranks the server; None if no child could be started or it failed.
+class FiguresWorker:
+    """One process at nice 19, spawned once and kept, that computes the O(crowd) figures of a large
+    crowd (:func:`app.services.overview.crowd_figures`, :func:`agreement_of_labels`) from copies of
+    the arrays: their CPU then neither holds the server's GIL (a thread's quarter second at 100,000
+    participants raised participants' label p99) nor outranks the server, and, unlike a process per
+    computation, nothing is spawned or imported again per refresh.
 
-    A process of its own (not a pool): if the server dies, the child finishes, fails to send, and exits.
+    It dies with the server: :meth:`close` (the app's lifespan) stops it, and, should the server be
+    killed (SIGKILL included), a thread in the worker sees its parent's sentinel and exits. A worker
+    that crashed is replaced at the next call. Thread-safe.
     """
-    context = multiprocessing.get_context("spawn")  # never fork a process that has threads
-    receiver, sender = context.Pipe(duplex=False)
-    child = context.Process(target=_child, args=(sender, function, args), daemon=True, name="dashboard-figures")
-    try:
-        child.start()
-    except (OSError, RuntimeError, AttributeError):  # no processes left, or a __main__ that cannot be re-imported
-        receiver.close()
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._pool: ProcessPoolExecutor | None = None
+        self._closed = False
+
+    def start(self) -> bool:
+        """Spawn the worker now (its imports take a second or two) rather than at the first
+        computation; False if no process could be started."""
+        return self.call(os.getpid) is not None
+
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id, None when none is running."""
+        pool = self._pool
+        processes = list((getattr(pool, "_processes", None) or {}).values()) if pool is not None else []
+        return processes[0].pid if processes else None
+
+    def call(self, function, *args, timeout_s: float = 600.0):
+        """``function(*args)`` computed in the worker; None if it could not be had (no process could
+        be started, the worker died or took longer than ``timeout_s``), after one try in a fresh
+        worker when the worker had died."""
+        for _ in range(2):
+            pool = self._running_pool()
+            if pool is None:
+                return None
+            try:
+                return pool.submit(function, *args).result(timeout=timeout_s)
+            except BrokenProcessPool:  # the worker died (killed, out of memory): a fresh one, once
+                self._discard(pool)
+            except (TimeoutError, OSError, RuntimeError, AttributeError):
+                self._discard(pool)
+                return None
         return None
-    finally:
-        sender.close()
-    try:
-        return receiver.recv() if receiver.poll(timeout_s) else None
-    except EOFError:  # the child died before it answered
-        return None
-    finally:
-        receiver.close()
-        child.join(timeout=5)
-        if child.is_alive():
-            child.kill()
+
+    def close(self) -> None:
+        """Stop the worker (any computation in flight is abandoned) and start no other."""
+        with self._lock:
+            self._closed = True
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            _stop(pool)
+
+    def _running_pool(self) -> ProcessPoolExecutor | None:
+        with self._lock:
+            if self._pool is None and not self._closed:
+                self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_worker_started)
+            return self._pool
+
+    def _discard(self, pool: ProcessPoolExecutor) -> None:
+        with self._lock:
+            if self._pool is pool:
+                self._pool = None
+        _stop(pool)
 
 
-def _child(sender, function, args: tuple) -> None:
+def _stop(pool: ProcessPoolExecutor) -> None:
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:  # a computation in flight is not waited for
+        if process.is_alive():
+            process.kill()
+
+
+def _worker_started() -> None:
+    """In the worker: the lowest priority, and an exit as soon as the server is gone."""
     os.nice(19)
-    try:
-        sender.send(function(*args))
-    finally:
-        sender.close()
+    parent = multiprocessing.parent_process()
+
+    def exit_with_the_server() -> None:
+        multiprocessing.connection.wait([parent.sentinel])  # readable once the server's end is closed
+        os._exit(0)
+
+    if parent is not None:
+        threading.Thread(target=exit_with_the_server, name="exit-with-the-server", daemon=True).start()

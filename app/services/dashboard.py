@@ -29,6 +29,7 @@ import threading
 import time
 from collections import Counter
 from datetime import datetime, timedelta, timezone
+from typing import NamedTuple
 
 import numpy as np
 from sqlalchemy import Integer, String, Text, case, column, exists, func, select, table
@@ -38,10 +39,8 @@ from sqlalchemy.orm import Session, aliased
 from app.core.db import write_transaction
 from app.export import export_participant_rows
 from app.models import Label, LabelEvent, Participant
-from app.services.crowd_quality import (
-    CrowdQuality, agreement_of, agreement_of_labels, in_a_child_process, report_of,
-)
-from app.services.overview import quality_page, status_lines, study_overview
+from app.services.crowd_quality import CrowdQuality, FiguresWorker, agreement_of, agreement_of_labels
+from app.services.overview import crowd_figures, quality_page, status_lines, study_overview
 from app.services.study import RunningStudy
 from pipeline.quality import Agreement, QualityReport
 
@@ -73,6 +72,19 @@ MARKS = table("dashboard_marks", column("study_id", String), column("last_event_
               column("gaps", Text))
 
 
+class CrowdFigures(NamedTuple):
+    """Everything of a crowd that costs O(crowd) (overview.crowd_figures), and what it was computed from."""
+
+    version: int  #: CrowdQuality.version of the copies it was computed from
+    computed_at: float  #: time.monotonic() when they were taken
+    computed_at_epoch: float  #: time.time() when they were taken (for the page)
+    rows: np.ndarray  #: (n,) CrowdQuality rows of the crowd, in participant id order
+    ids: np.ndarray  #: (n,) their participant ids
+    report: QualityReport
+    summary: dict  #: overview.crowd_summary
+    first_page: dict  #: overview.quality_page of everyone, page 1
+
+
 class DashboardFigures:
     """The dashboard's aggregates for one study, refreshed incrementally (module docstring)."""
 
@@ -91,11 +103,12 @@ class DashboardFigures:
         self._pages: dict[tuple[bool, int], tuple[float, bytes]] = {}
         #: the study definition's participants and labels as arrays (app.services.crowd_quality)
         self.crowd = CrowdQuality(rs)
-        #: include_debug -> (crowd version, time.monotonic() computed, crowd rows, report)
-        self._reports: dict[bool, tuple[int, float, np.ndarray, QualityReport]] = {}
-        #: (report's version and time, include_debug, agreement's time and currency) -> study_overview,
-        #: (report's version and time, include_debug, flag, page) -> quality_page
-        self._overviews: dict[tuple, dict] = {}
+        #: computes a large crowd's figures away from this process's GIL (started by warm_up, stopped by close)
+        self.worker = FiguresWorker()
+        #: include_debug -> the crowd's figures
+        self._reports: dict[bool, CrowdFigures] = {}
+        #: (figures' version and time, include_debug, flag, page) -> quality_page
+        self._pages_of_flags: dict[tuple, dict] = {}
         #: include_debug -> (key, Agreement, epoch s computed)
         self._agreements: dict[bool, tuple[tuple, Agreement, float]] = {}
         self._agreement_jobs: dict[bool, threading.Thread] = {}
@@ -122,6 +135,12 @@ class DashboardFigures:
         with self._lock:
             self._follow(db)
             self._overview(False, None, 1)
+        if self.crowd.n_rows > EXACT_QUALITY_ROWS:  # spawned and imported now, not at the first recomputation
+            threading.Thread(target=self.worker.start, name="dashboard-worker-start", daemon=True).start()
+
+    def close(self) -> None:
+        """Stop the worker process (the app's lifespan calls this when the server stops)."""
+        self.worker.close()
 
     def _follow(self, db) -> None:
         """Catch the tallies and the crowd up with what was written since the last look."""
@@ -161,82 +180,90 @@ class DashboardFigures:
                 "n_participants": sum(by_status[s] for s in STATUSES if s != "previewed"), "overview": quality}
 
     def _overview(self, include_debug: bool, flag: str | None, page: int) -> dict:
-        """study_overview and the quality_page of the crowd, recomputed only when the flags or the
-        agreement changed."""
+        """study_overview and the quality_page of the crowd, with when its flags were computed
+        (``flags_computed_at``, epoch s) and whether labels changed since (``flags_current``)."""
         # without debug participants both crowds are the same: one computation serves both
         include_debug = include_debug and bool(self.crowd.debug_[: self.crowd.n_rows].any())
-        rows, report = self._report(include_debug)
-        agreement = self._agreement(rows, report, include_debug)
-        version, computed_at = self._reports[include_debug][:2]
-        key = (version, computed_at, include_debug, agreement["computed_at"], agreement["current"])
-        page_key = (version, computed_at, include_debug, flag, page)
-        if len(self._overviews) >= 32:
-            self._overviews.clear()
-        if key not in self._overviews:
-            self._overviews[key] = study_overview(self._rs, self.crowd, rows, report, agreement)
-        if page_key not in self._overviews:
-            self._overviews[page_key] = quality_page(self.crowd, rows, report, flag=flag, page=page)
-        return {**self._overviews[key], **self._overviews[page_key]}
+        figures = self._report(include_debug)
+        agreement = self._agreement(figures, include_debug)
+        if flag is None and page == 1:
+            table = figures.first_page
+        else:
+            key = (figures.version, figures.computed_at, include_debug, flag, page)
+            if len(self._pages_of_flags) >= 32:
+                self._pages_of_flags.clear()
+            if key not in self._pages_of_flags:
+                self._pages_of_flags[key] = quality_page(figures.ids, figures.report, flag=flag, page=page)
+            table = self._pages_of_flags[key]
+        return {**study_overview(self._rs, figures.summary, agreement), **table,
+                "flags_computed_at": figures.computed_at_epoch, "flags_current": figures.version == self.crowd.version,
+                "flags_refresh_s": QUALITY_REFRESH_S}
 
-    def _report(self, include_debug: bool) -> tuple[np.ndarray, QualityReport]:
-        """The crowd's rows and flags, recomputed when the crowd changed: here on every change up to
-        EXACT_QUALITY_ROWS participants; for a larger crowd at most every QUALITY_REFRESH_S, in a child
-        process at nice 19 (at 100,000 participants one computation is a quarter of a second of CPU,
-        which in this process took the GIL from the label path and raised participants' p99), the
-        page showing the last flags meanwhile."""
+    def _report(self, include_debug: bool) -> CrowdFigures:
+        """The crowd's flags and everything else that costs O(crowd) (overview.crowd_figures), recomputed
+        when the crowd changed: here on every change up to EXACT_QUALITY_ROWS participants; for a larger
+        crowd at most every QUALITY_REFRESH_S, in the worker process (at 100,000 participants one
+        computation is a quarter of a second of CPU, which in this process took the GIL from the
+        label path and raised participants' p99), the page showing the last ones meanwhile."""
         cached = self._reports.get(include_debug)
-        if cached is None or (cached[0] != self.crowd.version and self.crowd.n_rows <= EXACT_QUALITY_ROWS):
-            rows = self.crowd.crowd(include_debug)
-            cached = (self.crowd.version, time.monotonic(), rows, self.crowd.report(rows))
+        if cached is None or (cached.version != self.crowd.version and self.crowd.n_rows <= EXACT_QUALITY_ROWS):
+            version, taken_at, taken_epoch, rows, inputs = self._inputs(include_debug)
+            cached = CrowdFigures(version, taken_at, taken_epoch, rows, inputs["ids"],
+                                  *crowd_figures(inputs, self._rs.study.checks.quality))
             self._reports[include_debug] = cached
-        elif cached[0] != self.crowd.version and time.monotonic() - cached[1] >= QUALITY_REFRESH_S:
+        elif cached.version != self.crowd.version and time.monotonic() - cached.computed_at >= QUALITY_REFRESH_S:
             job = self._report_jobs.get(include_debug)
             if job is None or not job.is_alive():
                 self._report_jobs[include_debug] = self._start_report(include_debug)
-        return cached[2], cached[3]
+        return cached
+
+    def _inputs(self, include_debug: bool) -> tuple[int, float, float, np.ndarray, dict]:
+        """(crowd version, time.monotonic(), time.time(), crowd rows, copies of their quality inputs), taken now."""
+        rows = self.crowd.crowd(include_debug)
+        return self.crowd.version, time.monotonic(), time.time(), rows, self.crowd.quality_inputs(rows)
 
     def _start_report(self, include_debug: bool) -> threading.Thread:
-        """A thread that has the crowd's flags computed in a child process, from copies taken now."""
-        version, taken_at = self.crowd.version, time.monotonic()
-        rows = self.crowd.crowd(include_debug)
-        inputs, rules = self.crowd.quality_inputs(rows), self._rs.study.checks.quality
+        """A thread that has the crowd's figures computed in the worker process, from copies taken now."""
+        version, taken_at, taken_epoch, rows, inputs = self._inputs(include_debug)
+        rules = self._rs.study.checks.quality
 
         def compute() -> None:
-            report = in_a_child_process(report_of, inputs, rules)
-            if report is None:  # no child process to be had: in this thread, then
-                report = report_of(inputs, rules)
+            result = self.worker.call(crowd_figures, inputs, rules)
+            if result is None:  # no worker to be had: in this thread, then
+                result = crowd_figures(inputs, rules)
             with self._lock:
-                self._reports[include_debug] = (version, taken_at, rows, report)
+                self._reports[include_debug] = CrowdFigures(version, taken_at, taken_epoch, rows, inputs["ids"],
+                                                            *result)
 
         job = threading.Thread(target=compute, name="dashboard-flags", daemon=True)
         job.start()
         return job
 
-    def _agreement(self, rows, report: QualityReport, include_debug: bool) -> dict:
+    def _agreement(self, figures: CrowdFigures, include_debug: bool) -> dict:
         """{"agreement": Agreement or None, "computed_at": epoch s or None, "current": bool} of the
         participants no rule excludes (the replay's crowd).
 
         Recomputed when the crowd changed: here for a crowd of up to SYNC_AGREEMENT_RATERS, else at most
-        every AGREEMENT_REFRESH_S in a child process at nice 19 (its 1,000 resamples take seconds of CPU
-        at 100,000 participants: a thread would hold the GIL against participants' requests), the
-        page showing the last result and its age meanwhile.
+        every AGREEMENT_REFRESH_S in the worker process (its 1,000 resamples take seconds of CPU at
+        100,000 participants: a thread would hold the GIL against participants' requests), the page
+        showing the last result and its age meanwhile.
         """
         key = (self.crowd.version, include_debug)
         last = self._agreements.get(include_debug)
         if last is not None and last[0] == key:
             return {"agreement": last[1], "computed_at": last[2], "current": True}
-        kept = rows[~report.excluded & ~self.crowd.debug_[rows]]
+        kept = figures.rows[~figures.report.excluded & ~self.crowd.debug_[figures.rows]]
         if len(kept) <= SYNC_AGREEMENT_RATERS:
             self._agreements[include_debug] = (key, agreement_of(self.crowd.reliability(kept)), time.time())
-            return self._agreement(rows, report, include_debug)
+            return self._agreement(figures, include_debug)
         job = self._agreement_jobs.get(include_debug)
         due = last is None or time.time() - last[2] >= AGREEMENT_REFRESH_S
         if due and (job is None or not job.is_alive()):
             labels = self.crowd.main_labels(kept)  # a copy: the thread never sees the arrays change
 
             def compute() -> None:
-                result = in_a_child_process(agreement_of_labels, labels)
-                if result is None:  # no child process to be had: here, then, at the same seed
+                result = self.worker.call(agreement_of_labels, labels)
+                if result is None:  # no worker to be had: here, then, at the same seed
                     result = agreement_of_labels(labels)
                 with self._lock:
                     self._agreements[include_debug] = (key, result, time.time())

@@ -5,6 +5,8 @@ Every quality figure is pipeline.quality's, computed over the arrays that
 app.services.crowd_quality.CrowdQuality keeps (the same inputs the exports read from their
 rows), so the dashboard, the downloads and ``replay`` cannot disagree; the status counts come
 from app.services.dashboard's SQL counts. Only one page of the quality table is listed.
+:func:`crowd_figures` is everything that costs O(crowd): a pure function of copied arrays, so that
+a large crowd's can run in the dashboard's worker process (app.services.crowd_quality.FiguresWorker).
 """
 
 from __future__ import annotations
@@ -16,9 +18,10 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from app.services.crowd_quality import CrowdQuality
+from app.services.crowd_quality import UNANSWERED, report_of
 from app.services.study import RunningStudy
-from pipeline.quality import FLAG_MEANINGS, FLAGS, QualityReport, participant_columns
+from pipeline.quality import FLAG_MEANINGS, FLAGS, ROLE_CODES, QualityReport, participant_columns
+from pipeline.study import QualityRules
 
 #: the dashboard's status lines, in order, each with what it counts; "finished" includes
 #: "handed back", so "completed 0, submitted 2" can no longer read as "no one finished"
@@ -37,44 +40,64 @@ RT_EDGES_MS = (0, 100, 150, 200, 300, 500, 750, 1000, 1500, 2000, 3000, 5000, 10
 QUALITY_PAGE_ROWS = 50
 
 
-def study_overview(rs: RunningStudy, crowd: CrowdQuality, rows: np.ndarray, report: QualityReport,
-                   agreement: dict) -> dict:
-    """The quality half of the dashboard for the crowd ``rows`` (CrowdQuality rows) and its ``report``,
-    except the flag table's page (:func:`quality_page`)."""
-    rules = rs.study.checks.quality
-    # whole ms, as participants.csv gives them (round half to even, as Python's round)
-    medians = np.round(report.median_response_ms[np.isfinite(report.median_response_ms)])
+def study_overview(rs: RunningStudy, summary: dict, agreement: dict) -> dict:
+    """The quality half of the dashboard from a :func:`crowd_summary` and the agreement, except the
+    flag table's page (:func:`quality_page`)."""
     return {
         "target": rs.study.target_participants,
-        "orders": _orders(rs, crowd.order_counts(rows)),
-        "flag_counts": {name: int(report.flags[name].sum()) for name in FLAGS},
-        "excluded": int(report.excluded.sum()),
+        "orders": _orders(rs, summary["order_counts"]),
+        "flag_counts": summary["flag_counts"],
+        "excluded": summary["excluded"],
         "flag_meanings": FLAG_MEANINGS,
-        "exclude_rules": rules.exclude,
+        "exclude_rules": rs.study.checks.quality.exclude,
         "agreement": agreement["agreement"],
         "agreement_computed_at": agreement["computed_at"],
         "agreement_current": agreement["current"],
-        "response_times": _histogram(crowd.answer_times(rows), rules.speeding_floor_ms),
+        "response_times": summary["response_times"],
+        "median_times": summary["median_times"],
+    }
+
+
+def crowd_figures(inputs: dict, rules: QualityRules) -> tuple[QualityReport, dict, dict]:
+    """(report, :func:`crowd_summary`, the flag table's first page) of
+    :meth:`CrowdQuality.quality_inputs`: every figure of the dashboard that costs O(crowd), in one
+    call that runs here for a small crowd and in the dashboard's worker process for a large one."""
+    report = report_of(inputs, rules)
+    return report, crowd_summary(inputs, report, rules), quality_page(inputs["ids"], report)
+
+
+def crowd_summary(inputs: dict, report: QualityReport, rules: QualityRules) -> dict:
+    """Flag and exclusion counts, participants per viewing order (``(n_orders,)``) and the two
+    response-time histograms of the crowd of :meth:`CrowdQuality.quality_inputs`."""
+    order = inputs["order"]
+    timed = inputs["action_role"] != ROLE_CODES["practice"]
+    labels, ms = inputs["labels"][:, timed], inputs["response_ms"][:, timed]
+    # whole ms, as participants.csv gives them (round half to even, as Python's round)
+    medians = np.round(report.median_response_ms[np.isfinite(report.median_response_ms)])
+    return {
+        "order_counts": np.bincount(order[order >= 0], minlength=inputs["n_orders"]),
+        "flag_counts": {name: int(report.flags[name].sum()) for name in FLAGS},
+        "excluded": int(report.excluded.sum()),
+        "response_times": _histogram(ms[labels != UNANSWERED].astype(float), rules.speeding_floor_ms),
         "median_times": _histogram(medians, rules.speeding_median_ms),
     }
 
 
-def quality_page(crowd: CrowdQuality, rows: np.ndarray, report: QualityReport, *, flag: str | None = None,
-                 page: int = 1) -> dict:
-    """One page of the flag table of the crowd ``rows``.
+def quality_page(ids: np.ndarray, report: QualityReport, *, flag: str | None = None, page: int = 1) -> dict:
+    """One page of the flag table of the crowd whose participant ids are ``ids`` (``(n,)``, the
+    report's rows).
 
     ``flag``: list only participants with this flag raised (a FLAGS name, "excluded" or "any"; None:
     everyone), excluded ones first, then flagged ones, newest first within each, QUALITY_PAGE_ROWS
     to a ``page`` (1-based). ``page_columns``: the page's participant ids, in order, to their
     quality columns, for export_participant_rows.
     """
-    raised = np.zeros(len(rows), dtype=bool)
+    raised = np.zeros(len(ids), dtype=bool)
     for name in FLAGS:
         raised |= report.flags[name]
-    match = {None: np.ones(len(rows), dtype=bool), "any": raised, "excluded": report.excluded}.get(flag)
+    match = {None: np.ones(len(ids), dtype=bool), "any": raised, "excluded": report.excluded}.get(flag)
     if match is None:
         match = report.flags[flag]
-    ids = np.array(crowd.ids_, dtype=np.int64)[rows]
     rank = report.excluded.astype(np.int64) + raised  # 2 excluded, 1 flagged, 0 neither
     candidates = np.flatnonzero(match)
     ordered = candidates[np.lexsort((-ids[candidates], -rank[candidates]))]

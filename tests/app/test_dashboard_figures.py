@@ -3,6 +3,8 @@ figures computed from every export row."""
 
 from __future__ import annotations
 
+import os
+
 import random
 from collections import Counter
 from datetime import datetime, timedelta, timezone
@@ -308,8 +310,9 @@ def test_a_large_crowds_flags_are_recomputed_at_most_every_quality_refresh_s(cli
         assert dashboard.figures(db, include_debug=False, abandon_minutes=30, now=now)["overview"]["excluded"] == 1
 
 
-def test_a_report_from_a_child_process_equals_the_one_computed_here(client, app):
-    from app.services.crowd_quality import in_a_child_process, report_of
+def test_the_figures_from_the_worker_process_equal_the_ones_computed_here(client, app):
+    from app.services.crowd_quality import FiguresWorker
+    from app.services.overview import crowd_figures
 
     label_each(client, start_participant(client, **mturk_ids("QC1", "A1")), careful)
     label_all(client, start_participant(client, **mturk_ids("QC2", "A2")), "good")
@@ -318,7 +321,14 @@ def test_a_report_from_a_child_process_equals_the_one_computed_here(client, app)
         dashboard.figures(db, include_debug=False, abandon_minutes=30)
         crowd = dashboard.crowd
         inputs, rules = crowd.quality_inputs(crowd.crowd(False)), app.state.running_study.study.checks.quality
-    here, there = report_of(inputs, rules), in_a_child_process(report_of, inputs, rules)
-    assert there is not None and there.excluded.tolist() == here.excluded.tolist() == [False, True]
-    assert {k: v.tolist() for k, v in there.flags.items()} == {k: v.tolist() for k, v in here.flags.items()}
-    np.testing.assert_array_equal(there.median_response_ms, here.median_response_ms)
+    worker = FiguresWorker()
+    try:
+        here, there = crowd_figures(inputs, rules), worker.call(crowd_figures, inputs, rules)
+        assert worker.pid is not None and worker.pid != os.getpid()
+    finally:
+        worker.close()
+    assert there is not None and there[0].excluded.tolist() == here[0].excluded.tolist() == [False, True]
+    assert {k: v.tolist() for k, v in there[0].flags.items()} == {k: v.tolist() for k, v in here[0].flags.items()}
+    np.testing.assert_array_equal(there[0].median_response_ms, here[0].median_response_ms)
+    assert there[2] == here[2] and there[1]["response_times"] == here[1]["response_times"]
+    np.testing.assert_array_equal(there[1]["order_counts"], here[1]["order_counts"])
