@@ -10,8 +10,8 @@ one-off GL backend probe, scene compilation and MP4 + WebM encoding.
 app.rendering.framing and prints the worst case of each figure of issue #13: the
 grid's share of the frame, the share of the grid the robot hides, the smallest cube,
 whether the gripper's cell was always in view, the smallest per-move shift of the
-gripper (share of the frame's width), the smallest grey-level gap of the cubes and how
-much of the arm shows, all outside the overview inset; then the most the inset covers of
+gripper (share of the frame's width), the smallest grey-level gap of the cubes, how
+much of the arm shows and how light its forearm, wrist and gripper are, all outside the overview inset; then the most the inset covers of
 the grid, the cubes and the markers, the smallest part of the robot in the inset (share
 of the inset's pixels) and the smallest shift of the gripper in the inset over a clip.
 
@@ -90,7 +90,7 @@ def framing(width: int, height: int, fps: int) -> None:
     reader = FrameReader(scene)
     hidden, robot, cube, grey, shift, frames, cell_always = 0.0, [], [], [], [], 0, True
     arm = {part: [] for part in ("forearm", "wrist", "gripper")}
-    covered, inset_part, inset_shift = 0, 1.0, []
+    covered, inset_part, inset_shift, arm_grey = 0, 1.0, [], []
     inset_px = scene.inset.width * scene.inset.height
     try:
         for path in study.paths:
@@ -106,6 +106,7 @@ def framing(width: int, height: int, fps: int) -> None:
                 robot.append(r.robot_fraction)
                 cube.append(min(r.object_pixels.values()) / (width * height))
                 grey.append(abs(r.object_grey["goal"] - r.object_grey["distractor"]))
+                arm_grey.append(r.arm_grey)
                 cell_always &= r.gripper_cell_visible
                 for part, shares in arm.items():
                     shares.append(r.arm_pixels[part] / (width * height))
@@ -123,7 +124,8 @@ def framing(width: int, height: int, fps: int) -> None:
         f"{min(cube):.2%}; gripper's cell always in view: {cell_always}; smallest move shift {min(shift):.1%} "
         f"of the width; smallest red/blue grey gap {min(grey):.0f}/255; smallest wrist {min(arm['wrist']):.2%} "
         f"and gripper {min(arm['gripper']):.2%} of the frame; forearm on >= 0.4 % of the frame in "
-        f"{np.mean(np.array(arm['forearm']) >= 0.004):.0%} of the frames; the inset ({scene.inset.width}x"
+        f"{np.mean(np.array(arm['forearm']) >= 0.004):.0%} of the frames; forearm, wrist and gripper "
+        f"{np.mean(arm_grey):.0f}/255 grey on average (>= {min(arm_grey):.0f} in every frame); the inset ({scene.inset.width}x"
         f"{scene.inset.height} in {scene.inset.box}) covers at most {covered} px of the grid, cubes and markers, "
         f"shows each part of the robot on >= {inset_part:.1%} of its pixels, and its gripper moves >= "
         f"{min(inset_shift):.1%} of its width over a clip"

@@ -36,7 +36,7 @@ from app.rendering.errors import RenderError
 from pipeline.study import StudyDefinition
 
 #: Bump whenever the scene, the motion, the timing or the encoding changes the output.
-RENDERER_VERSION = "fetch-grid-5"
+RENDERER_VERSION = "fetch-grid-6"
 
 MANIFEST_NAME = "manifest.json"
 RENDER_INFO_NAME = "render.json"

@@ -46,6 +46,8 @@ class FrameReading:
     * ``arm_pixels``: pixels showing each part of :data:`ARM_PARTS`, by name;
     * ``object_pixels``: pixels showing each cube, by role ("goal", "distractor");
     * ``object_grey``: mean luma (0-255) of each cube's pixels;
+    * ``arm_grey``: mean luma (0-255) of the forearm's, wrist's and gripper's pixels
+      (NaN if none show);
     * ``gripper_cell``: the cell nearest below the gripper; ``gripper_cell_visible``:
       its centre's pixel shows the grid, a marker or a cube, not the robot;
     * ``gripper_px``: the gripper's projected position ``(u, v)`` in pixels.
@@ -67,6 +69,7 @@ class FrameReading:
     arm_pixels: dict[str, int]
     object_pixels: dict[str, int]
     object_grey: dict[str, float]
+    arm_grey: float
     gripper_cell: tuple[int, int]
     gripper_cell_visible: bool
     gripper_px: tuple[float, float]
@@ -156,6 +159,8 @@ class FrameReader:
             object_grey[which] = float(grey[mask & outside].mean()) if (mask & outside).any() else float("nan")
             under_inset[which] = int((mask & covered).sum())
         under_inset["markers"] = int(((types == self._marker) & covered).sum())
+        near_arm = np.isin(geoms, np.concatenate([self._arm[p] for p in ("forearm", "wrist", "gripper")])) & outside
+        arm_grey = float(grey[near_arm].mean()) if near_arm.any() else float("nan")
         grip = scene.grip_position()
         n = scene.study.grid_size
         cell = nearest_cell(grip[:2], n)
@@ -179,6 +184,7 @@ class FrameReader:
             arm_pixels=arm_pixels,
             object_pixels=object_pixels,
             object_grey=object_grey,
+            arm_grey=arm_grey,
             gripper_cell=cell,
             gripper_cell_visible=bool(cell_visible),
             gripper_px=(float(gu), float(gv)),

@@ -63,13 +63,18 @@ GRID_LIGHT_RGB = (0.93, 0.93, 0.93)
 GRID_DARK_RGB = (0.85, 0.85, 0.85)
 #: Fetch's blue covers (shared.xml's ``robot0:blue`` class) and the grey they are painted.
 FETCH_BLUE_RGB = (0.086, 0.506, 0.767)
-ARM_GREY_RGB = (0.36, 0.36, 0.38)
+ARM_GREY_RGB = (0.55, 0.55, 0.57)
 #: The start cell's outline: width as a fraction of a cell, and colour.
 START_OUTLINE_FRACTION = 0.08
 START_OUTLINE_RGBA = (0.12, 0.12, 0.12, 1.0)
 #: The shadow under the gripper: radius as a fraction of a cell, and colour.
 SHADOW_RADIUS_FRACTION = 0.36
 SHADOW_RGBA = (0.0, 0.0, 0.0, 0.45)
+#: Diffuse light from the camera (the headlight) and from the scene's overhead light: with
+#: 0.3 and 0.6 the forearm, wrist and gripper were 96 of 255 grey on average and a third of
+#: their pixels darker than 80; with these (and ARM_GREY_RGB 0.55, was 0.36) 130 and 16 %.
+HEADLIGHT_DIFFUSE = 0.6
+OVERHEAD_DIFFUSE = 0.3
 #: Multisample anti-aliasing of the offscreen buffer (0 = off; see build_spec).
 OFFSCREEN_SAMPLES = 0
 #: The gripper's orientation (fingers pointing down), as FetchEnv sets it.
@@ -159,12 +164,15 @@ def build_spec(study: StudyDefinition, width: int, height: int):
             texture.builtin = mujoco.mjtBuiltin.mjBUILTIN_FLAT
             texture.rgb1 = [0.86, 0.89, 0.93]
             texture.rgb2 = [0.86, 0.89, 0.93]
-    # Light so that the 0.93-grey table is not saturated to white and the grid shows.
+    # Light so that the 0.93-grey table is not saturated to white and the grid shows. Most
+    # of it comes from the camera (the headlight), not from above: the grid's greys stay
+    # the same, but the faces of the white wrist and gripper turned toward the camera are
+    # lit, so from above they read as a light-grey arm rather than a dark block.
     spec.visual.headlight.ambient = [0.05, 0.05, 0.05]
-    spec.visual.headlight.diffuse = [0.3, 0.3, 0.3]
+    spec.visual.headlight.diffuse = [HEADLIGHT_DIFFUSE] * 3
     for light in spec.lights:
         light.ambient = [0.15, 0.15, 0.15]
-        light.diffuse = [0.6, 0.6, 0.6]
+        light.diffuse = [OVERHEAD_DIFFUSE] * 3
 
     # Multisampling quadruples llvmpipe's work per pixel; without it edges are slightly
     # jagged but a cold render of the paper's clips takes half the time.

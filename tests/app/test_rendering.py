@@ -297,6 +297,14 @@ def test_the_inset_is_a_study_setting(study):
             scene.close()
 
 
+def test_the_arm_is_lit_from_the_camera_so_it_reads_as_a_light_arm(framing):
+    """The faces of the forearm, wrist and gripper turned toward the camera are lit by the headlight:
+    their mean grey is at least 110 of 255 in every frame (96 on average with the light from above)."""
+    _, readings, _, _ = framing
+    greys = [r.arm_grey for frames in readings.values() for r, _ in frames]
+    assert min(greys) >= 110, min(greys)
+
+
 def test_red_and_blue_differ_in_grey_in_every_frame(framing):
     _, readings, _, _ = framing
     for frames in readings.values():
