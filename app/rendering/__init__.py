@@ -1,6 +1,7 @@
 """Offscreen MuJoCo videos of the Fetch robot for a study (``ensure_rendered``).
 
 See :mod:`app.rendering.scene` for the scene and the cell ↔ table mapping,
+:mod:`app.rendering.inset` for the live overview of the whole robot in every frame,
 :mod:`app.rendering.gl` for the choice of OpenGL backend, :mod:`app.rendering.encode`
 for the video formats and :mod:`app.rendering.cache` for the cache.
 """
