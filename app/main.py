@@ -159,6 +159,7 @@ def _limit_worker_threads(n_threads: int):
         try:
             yield
         finally:
+            app.state.dashboard.close()  # its worker process ends with the server
             if loop_watch is not None:
                 loop_watch.cancel()
             app.state.postgres_label_writer = app.state.postgres_sessions = None
