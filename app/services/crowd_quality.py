@@ -49,7 +49,7 @@ class CrowdQuality:
     vectorised :func:`pipeline.quality.quality_flags` over them, not a read of every row.
 
     - ``labels_`` ``(n_rows, n_shown)`` int8: LABEL_CODES of each participant's current answer to each
-      of ``study.shown_actions()``, UNANSWERED where none; ``response_ms_`` and ``revision_`` beside it.
+      of ``study.shown_actions()``, UNANSWERED where none; ``response_ms_`` and ``revision_`` (int32) beside it.
       Label events are applied with :meth:`apply_event` (app.services.dashboard reads them); an
       event older than the answer held (a lower revision) is ignored, so applying one twice is harmless.
     - Per row: the check columns the exports compute (comprehension attempts and pass, time on task),
@@ -67,10 +67,11 @@ class CrowdQuality:
         shown = rs.study.shown_actions()
         self._column = {(a.clip, a.step): j for j, a in enumerate(shown)}
         self._orders = {"-".join(map(str, order)): k for k, order in enumerate(rs.clip_orders)}
-        self.ids_: list[int] = []
+        self.ids_ = np.zeros(0, dtype=np.int64)  # participant id of each row (rows beyond n_rows unused)
+        self._n = 0
         self._row: dict[int, int] = {}
         self.labels_ = np.full((0, len(shown)), UNANSWERED, dtype=np.int8)
-        self.response_ms_ = np.zeros((0, len(shown)), dtype=np.int64)
+        self.response_ms_ = np.zeros((0, len(shown)), dtype=np.int32)  # the API caps it at a day, < 2**31
         self.revision_ = np.zeros((0, len(shown)), dtype=np.int32)
         self.attempts_ = np.zeros(0, dtype=np.int64)
         self.passed_ = np.zeros(0, dtype=bool)
@@ -87,7 +88,7 @@ class CrowdQuality:
 
     @property
     def n_rows(self) -> int:
-        return len(self.ids_)
+        return self._n
 
     def load(self, db) -> None:
         """Every participant of the study definition and their current labels (once, at start).
@@ -102,14 +103,8 @@ class CrowdQuality:
         query = (select(Label.participant_id, Label.clip * _KEY + Label.step, code, Label.response_ms, Label.revision)
                  .join(Participant, Participant.id == Label.participant_id)
                  .where(Participant.study_digest == self._rs.digest))
-        # the DBAPI cursor's plain tuples: SQLAlchemy's result rows cost 4 s more at 1.5 M labels
-        # (the only bound value is the digest, a hex string, so binding it literally is safe)
-        cursor = conn.connection.dbapi_connection.cursor()
-        try:
-            cursor.execute(str(query.compile(dialect=conn.dialect, compile_kwargs={"literal_binds": True})))
-            rows = np.array(cursor.fetchall(), dtype=np.int64).reshape(-1, 5)
-        finally:
-            cursor.close()
+        # the only bound value is the digest, a hex string, so binding it literally is safe
+        rows = np.array(plain_rows(conn, query), dtype=np.int64).reshape(-1, 5)
         if len(rows):
             row_of = np.full(max(self._row) + 1, -1, dtype=np.int64)
             row_of[list(self._row)] = list(self._row.values())
@@ -137,7 +132,7 @@ class CrowdQuality:
         """New participants, the started ones and those that stopped being started since the last look;
         then the events of participants that were not read yet."""
         db = db.connection()  # Core rows: the ORM's cost a second per 100,000
-        was_open = {self.ids_[r] for r in np.flatnonzero(self.open_).tolist()}
+        was_open = set(self.ids_[np.flatnonzero(self.open_[: self._n])].tolist())
         newest = self._max_id
         seen = self._read_participants(db, select(*_PARTICIPANT_COLUMNS).where(
             (Participant.id > newest) | Participant.id.in_(list(self._gaps))
@@ -183,26 +178,30 @@ class CrowdQuality:
         return seen
 
     def _add_row(self, participant_id: int) -> int:
-        r = len(self.ids_)
+        r = self._n
         if r == len(self.attempts_):  # grow every array by half (amortised O(1) per participant)
             extra = max(64, r // 2)
             self.labels_ = np.vstack([self.labels_, np.full((extra, self.labels_.shape[1]), UNANSWERED, np.int8)])
-            self.response_ms_ = np.vstack([self.response_ms_, np.zeros((extra, self.labels_.shape[1]), np.int64)])
+            self.response_ms_ = np.vstack([self.response_ms_, np.zeros((extra, self.labels_.shape[1]), np.int32)])
             self.revision_ = np.vstack([self.revision_, np.zeros((extra, self.labels_.shape[1]), np.int32)])
+            self.ids_ = np.concatenate([self.ids_, np.zeros(extra, np.int64)])
             self.attempts_ = np.concatenate([self.attempts_, np.zeros(extra, np.int64)])
             self.passed_ = np.concatenate([self.passed_, np.zeros(extra, bool)])
             self.time_on_task_s_ = np.concatenate([self.time_on_task_s_, np.full(extra, math.nan)])
             self.debug_ = np.concatenate([self.debug_, np.zeros(extra, bool)])
             self.order_ = np.concatenate([self.order_, np.full(extra, -1, np.int64)])
             self.open_ = np.concatenate([self.open_, np.zeros(extra, bool)])
-        self.ids_.append(participant_id)
+        self.ids_[r] = participant_id
+        self._n += 1
         self._row[participant_id] = r
         return r
 
     def crowd(self, include_debug: bool) -> np.ndarray:
         """Row indices of the crowd the exports compare each participant with, in participant id order
         (the exports' order, which the agreement bootstrap's draws depend on)."""
-        rows = np.argsort(np.array(self.ids_, dtype=np.int64), kind="stable")
+        ids = self.ids_[: self._n]
+        # rows are added in id order but for the odd late commit: sorting is then rarely needed
+        rows = np.arange(self._n) if bool((ids[1:] > ids[:-1]).all()) else np.argsort(ids, kind="stable")
         return rows if include_debug else rows[~self.debug_[rows]]
 
     def quality_inputs(self, rows: np.ndarray) -> dict:
@@ -211,7 +210,7 @@ class CrowdQuality:
         study = self._rs.study
         shown = study.shown_actions()
         return {
-            "ids": np.array(self.ids_, dtype=np.int64)[rows], "order": self.order_[rows],
+            "ids": self.ids_[rows], "order": self.order_[rows],
             "n_orders": len(self._rs.clip_orders),
             "labels": self.labels_[rows], "response_ms": self.response_ms_[rows],
             "action_role": np.array([ROLE_CODES[a.role] for a in shown], dtype=np.int64),
@@ -228,6 +227,19 @@ class CrowdQuality:
     def reliability(self, rows: np.ndarray) -> np.ndarray:
         """``(len(rows), n_analysed)``: reliability_matrix of these participants over the analysed actions."""
         return reliability_of(self.main_labels(rows))
+
+
+def plain_rows(conn, query) -> list[tuple]:
+    """The rows of ``query`` as the DBAPI cursor's plain tuples, on the connection ``conn``:
+    SQLAlchemy's result rows cost 4 s more at 1.5 M labels, and tens of ms of the GIL per
+    dashboard refresh. Its bound values are written into the SQL, so they must be numbers or
+    strings the program made (ids, digests), never text a user typed."""
+    cursor = conn.connection.dbapi_connection.cursor()
+    try:
+        cursor.execute(str(query.compile(dialect=conn.dialect, compile_kwargs={"literal_binds": True})))
+        return cursor.fetchall()
+    finally:
+        cursor.close()
 
 
 def agreement_of(matrix: np.ndarray) -> Agreement:

@@ -39,7 +39,7 @@ from sqlalchemy.orm import Session, aliased
 from app.core.db import write_transaction
 from app.export import export_participant_rows
 from app.models import Label, LabelEvent, Participant
-from app.services.crowd_quality import CrowdQuality, FiguresWorker, agreement_of, agreement_of_labels
+from app.services.crowd_quality import CrowdQuality, FiguresWorker, agreement_of, agreement_of_labels, plain_rows
 from app.services.overview import crowd_figures, quality_page, status_lines, study_overview
 from app.services.study import RunningStudy
 from pipeline.quality import Agreement, QualityReport
@@ -291,9 +291,10 @@ class DashboardFigures:
         )
         # two statements, not one with "id > last OR id IN gaps": SQLite answers that OR by
         # scanning every label event (1.5 M at 100,000 sessions); each alone is an id lookup
-        events = db.execute(query.where(e.id > self._last_event_id)).all()
+        conn = db.connection()
+        events = plain_rows(conn, query.where(e.id > self._last_event_id))  # ids only are bound
         if self._gaps:
-            events = sorted(db.execute(query.where(e.id.in_(list(self._gaps)))).all() + events, key=lambda r: r[0])
+            events = sorted(plain_rows(conn, query.where(e.id.in_(list(self._gaps)))) + events, key=lambda r: r[0])
         expected = self._last_event_id + 1
         # every study's events are read, so that another study's ids are not taken for gaps
         for event_id, clip, step, label, previous, debug, study_id, digest, participant, ms, revision in events:
