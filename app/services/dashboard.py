@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import threading
 import time
 from collections import Counter
@@ -70,6 +71,37 @@ TALLIES = table("dashboard_tallies", column("study_id", String), column("clip", 
                 column("label", String), column("debug", Integer), column("n", Integer))
 MARKS = table("dashboard_marks", column("study_id", String), column("last_event_id", Integer),
               column("gaps", Text))
+
+
+class QuickGilSwitches:
+    """While any dashboard computation runs (in a worker thread), a thread waiting for the GIL gets it
+    after ``switch_s`` instead of Python's 5 ms: the event loop that serves participants gives the GIL
+    up at each socket read and write, and then waited up to 5 ms to get it back from the dashboard's
+    thread each time (the convoy that raised their label tail). Restored when the last one ends."""
+
+    def __init__(self, switch_s: float) -> None:
+        self._switch_s = switch_s
+        self._lock = threading.Lock()
+        self._running = 0
+        self._previous = sys.getswitchinterval()
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._running == 0:
+                self._previous = sys.getswitchinterval()
+                sys.setswitchinterval(min(self._switch_s, self._previous))
+            self._running += 1
+
+    def __exit__(self, *exc) -> None:
+        with self._lock:
+            self._running -= 1
+            if self._running == 0:
+                sys.setswitchinterval(self._previous)
+
+
+#: seconds a thread holds the GIL against a waiting one while the dashboard computes (Python's default: 0.005)
+GIL_SWITCH_S = 0.0005
+quick_gil_switches = QuickGilSwitches(GIL_SWITCH_S)
 
 
 class CrowdFigures(NamedTuple):

@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 
 from app.services.crowd_quality import FiguresWorker
 from tests.app.test_dashboard_figures import careful
-from tests.app.utils.participants import label_all, label_each, mturk_ids, start_participant
+from tests.app.utils.participants import ADMIN_TOKEN, label_all, label_each, mturk_ids, start_participant
 
 REPO = Path(__file__).resolve().parents[2]
 #: a server in miniature: it starts the worker, says both pids, and waits to be killed
@@ -123,3 +123,28 @@ def test_the_dashboard_keeps_its_figures_when_the_worker_dies_or_is_gone(client,
         label_all(client, start_participant(client, **mturk_ids("WK3", "A3")), "good")
         overview = refresh_flags(app, db)
     assert overview["excluded"] == 2 and overview["n_matching"] == 3 and overview["flags_current"]
+
+
+def test_the_gil_switches_quickly_only_while_a_dashboard_computes():
+    from app.services.dashboard import GIL_SWITCH_S, QuickGilSwitches
+
+    default = sys.getswitchinterval()
+    switches = QuickGilSwitches(GIL_SWITCH_S)
+    with switches:
+        assert sys.getswitchinterval() == pytest.approx(GIL_SWITCH_S)
+        with switches:  # a second admin's request at the same time
+            assert sys.getswitchinterval() == pytest.approx(GIL_SWITCH_S)
+        assert sys.getswitchinterval() == pytest.approx(GIL_SWITCH_S)  # the first still computes
+    assert sys.getswitchinterval() == default
+
+
+def test_the_page_says_how_old_a_large_crowds_flags_are(client, app, monkeypatch):
+    monkeypatch.setattr("app.services.dashboard.EXACT_QUALITY_ROWS", 0)
+    monkeypatch.setattr("app.services.dashboard.QUALITY_REFRESH_S", 3600.0)
+    label_each(client, start_participant(client, **mturk_ids("FA1", "A1")), careful)
+    headers = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+    app.state.dashboard._reports.clear()  # computed now, from the labels as they are
+    assert "Flags computed" not in client.get("/admin?refresh=0", headers=headers).text
+    label_all(client, start_participant(client, **mturk_ids("FA2", "A2")), "good")
+    html = " ".join(client.get("/admin?refresh=0", headers=headers).text.split())
+    assert "Flags computed" in html and "at most every 1 h 0 min" in html and "0 participants excluded" in html

@@ -17,6 +17,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from app.api.deps import ADMIN_COOKIE, RunningStudyDep, SettingsDep, check_same_origin, require_admin, templates
 from app.core.db import SessionDep
 from app.core.security import ADMIN_SESSION_SECONDS, admin_session_cookie, admin_token_matches
+from app.services.dashboard import quick_gil_switches
 from app.services.overview import filter_names, human_duration, human_time
 
 templates.env.filters["human_time"] = human_time
@@ -82,7 +83,8 @@ def dashboard(request: Request, db: SessionDep, rs: RunningStudyDep, settings: S
         return templates.TemplateResponse(request=request, name="admin/dashboard.html", context=context).body
 
     dashboard_cache = request.app.state.dashboard
-    if flag is None and page == 1 and refresh == REFRESH_SECONDS:  # the same page for every admin, reused
-        return HTMLResponse(dashboard_cache.page(db, render, include_debug=include_debug, abandon_minutes=minutes))
-    return HTMLResponse(render(dashboard_cache.figures(db, include_debug=include_debug, abandon_minutes=minutes,
-                                                       flag=flag, page=page)))
+    with quick_gil_switches:  # this thread must not keep participants' requests waiting for the GIL
+        if flag is None and page == 1 and refresh == REFRESH_SECONDS:  # the same page for every admin, reused
+            return HTMLResponse(dashboard_cache.page(db, render, include_debug=include_debug, abandon_minutes=minutes))
+        return HTMLResponse(render(dashboard_cache.figures(db, include_debug=include_debug, abandon_minutes=minutes,
+                                                           flag=flag, page=page)))
