@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import threading
 import time
 from collections import Counter
@@ -39,7 +40,7 @@ from sqlalchemy.orm import Session, aliased
 from app.core.db import write_transaction
 from app.export import export_participant_rows
 from app.models import Label, LabelEvent, Participant
-from app.services.crowd_quality import CrowdQuality, FiguresWorker, agreement_of, agreement_of_labels
+from app.services.crowd_quality import CrowdQuality, FiguresWorker, agreement_of, agreement_of_labels, plain_rows
 from app.services.overview import crowd_figures, quality_page, status_lines, study_overview
 from app.services.study import RunningStudy
 from pipeline.quality import Agreement, QualityReport
@@ -70,6 +71,37 @@ TALLIES = table("dashboard_tallies", column("study_id", String), column("clip", 
                 column("label", String), column("debug", Integer), column("n", Integer))
 MARKS = table("dashboard_marks", column("study_id", String), column("last_event_id", Integer),
               column("gaps", Text))
+
+
+class QuickGilSwitches:
+    """While any dashboard computation runs (in a worker thread), a thread waiting for the GIL gets it
+    after ``switch_s`` instead of Python's 5 ms: the event loop that serves participants gives the GIL
+    up at each socket read and write, and then waited up to 5 ms to get it back from the dashboard's
+    thread each time (the convoy that raised their label tail). Restored when the last one ends."""
+
+    def __init__(self, switch_s: float) -> None:
+        self._switch_s = switch_s
+        self._lock = threading.Lock()
+        self._running = 0
+        self._previous = sys.getswitchinterval()
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._running == 0:
+                self._previous = sys.getswitchinterval()
+                sys.setswitchinterval(min(self._switch_s, self._previous))
+            self._running += 1
+
+    def __exit__(self, *exc) -> None:
+        with self._lock:
+            self._running -= 1
+            if self._running == 0:
+                sys.setswitchinterval(self._previous)
+
+
+#: seconds a thread holds the GIL against a waiting one while the dashboard computes (Python's default: 0.005)
+GIL_SWITCH_S = 0.0005
+quick_gil_switches = QuickGilSwitches(GIL_SWITCH_S)
 
 
 class CrowdFigures(NamedTuple):
@@ -291,9 +323,10 @@ class DashboardFigures:
         )
         # two statements, not one with "id > last OR id IN gaps": SQLite answers that OR by
         # scanning every label event (1.5 M at 100,000 sessions); each alone is an id lookup
-        events = db.execute(query.where(e.id > self._last_event_id)).all()
+        conn = db.connection()
+        events = plain_rows(conn, query.where(e.id > self._last_event_id))  # ids only are bound
         if self._gaps:
-            events = sorted(db.execute(query.where(e.id.in_(list(self._gaps)))).all() + events, key=lambda r: r[0])
+            events = sorted(plain_rows(conn, query.where(e.id.in_(list(self._gaps)))) + events, key=lambda r: r[0])
         expected = self._last_event_id + 1
         # every study's events are read, so that another study's ids are not taken for gaps
         for event_id, clip, step, label, previous, debug, study_id, digest, participant, ms, revision in events:
