@@ -371,10 +371,18 @@ class SQLiteSessions:
     Why: on the ORM path each of these requests cost 1.5-3 ms of server CPU, most of it in
     the ORM and in threadpool hops that compete with the event loop for the GIL (and hold
     the SQLite writer lock while waiting for it). The business rules are the same functions
-    the ORM path calls; only the reads and writes are spelled in SQL. A method returns None
-    when it cannot run without waiting (another writer of this process holds the lock,
-    another process holds the database, or a COMMIT would fsync): the caller then takes
-    the ORM path, which waits in a worker thread.
+    the ORM path calls; only the reads and writes are spelled in SQL. On the event loop a
+    method never waits: it returns None when this process's writer lock or this connection
+    is taken, and the caller runs it again with ``wait=True`` in a worker thread, which
+    waits for them. It also returns None, waiting or not, when it cannot run here at all
+    (another process holds the database, a COMMIT would fsync, another process created
+    the participant): the caller then takes the ORM path.
+
+    Waiting in a thread on this same SQL, rather than falling back to the ORM whenever the
+    lock is busy, matters under load: the label writer holds the lock for most of each
+    second at 1,000 labels/s, and each ORM fallback cost 1.5-3 ms of CPU, which kept the
+    lock busier still. Runs of bench/server.py fell into that state at random (0.55 ->
+    0.65-0.88 ms of server CPU per request, steady p99 65-100 ms instead of 5-40 ms).
     """
 
     def __init__(self, engine: Engine) -> None:
@@ -395,7 +403,7 @@ class SQLiteSessions:
         self._load_json = json_type.result_processor(engine.dialect, None)
 
     def start(self, rs: RunningStudy, platform: str, ids: dict,
-              presented_token: str | None = None) -> tuple[dict, bool] | None:
+              presented_token: str | None = None, *, wait: bool = False) -> tuple[dict, bool] | None:
         """(SessionStarted body, created) like start_session + the progress read; None: use the ORM path.
 
         Raises PreviewForbidden, SessionConflict and ValueError as start_session does.
@@ -424,11 +432,11 @@ class SQLiteSessions:
             body = self._progress(conn, rs, participant_id, request.pseudonym, status, order)
             return {**body, "token": request.token}, created
 
-        return self._write(work)
+        return self._write(work, wait)
 
-    def progress(self, rs: RunningStudy, token: str | None) -> dict | None:
+    def progress(self, rs: RunningStudy, token: str | None, *, wait: bool = False) -> dict | None:
         """The GET /api/session body, or None when the connection is busy; Unauthenticated without a participant."""
-        if not self._conn_lock.acquire(blocking=False):
+        if not self._conn_lock.acquire(blocking=wait):
             return None
         try:
             conn = self._conn
@@ -441,7 +449,7 @@ class SQLiteSessions:
         finally:
             self._conn_lock.release()
 
-    def complete(self, rs: RunningStudy, token: str | None) -> dict | None:
+    def complete(self, rs: RunningStudy, token: str | None, *, wait: bool = False) -> dict | None:
         """The POST /api/complete body like complete_session, or None: use the ORM path.
 
         Raises Unauthenticated without a participant, SessionConflict while labels are missing.
@@ -464,7 +472,7 @@ class SQLiteSessions:
             return {"completion_code": code, "status": status, "outcome": outcome,
                     "submit": submit_instructions(rs, platform, self._load_json(raw_ids), code, outcome)}
 
-        return self._write(work)
+        return self._write(work, wait)
 
     def _participant(self, conn: sqlite3.Connection, rs: RunningStudy, token: str | None) -> tuple:
         """The caller's participants row (as _SQLITE_BY_TOKEN selects it); Unauthenticated if none."""
@@ -482,15 +490,16 @@ class SQLiteSessions:
         return progress_body(rs, name, status, order_text,
                              label_dicts(conn.execute(_SQLITE_LABELS, (participant_id,))))
 
-    def _write(self, work):
-        """``work(conn)`` in one BEGIN IMMEDIATE ... COMMIT under the writer lock; None if that would wait.
+    def _write(self, work, wait: bool = False):
+        """``work(conn)`` in one BEGIN IMMEDIATE ... COMMIT under the writer lock; None if that would
+        wait for this process's writer lock or this connection (unless ``wait``), or cannot run here.
 
         An exception from ``work`` rolls back and propagates.
         """
-        if not self._commit_ok or not self._write_lock.acquire(blocking=False):
+        if not self._commit_ok or not self._write_lock.acquire(blocking=wait):
             return None
         try:
-            if not self._conn_lock.acquire(blocking=False):
+            if not self._conn_lock.acquire(blocking=wait):
                 return None
             try:
                 conn = self._conn

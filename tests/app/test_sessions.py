@@ -1,5 +1,6 @@
 """POST /api/sessions, GET /api/session: create, resume, counterbalance, one session per worker."""
 
+import pytest
 from sqlalchemy import func, select
 
 from app.models import Participant
@@ -120,3 +121,47 @@ def test_participant_cannot_see_another_participants_labels(client):
     label_all(client, a)
     assert client.get("/api/session", headers=b["headers"]).json()["labels"] == []
     assert client.get("/api/session", headers={"X-Session-Token": "forged"}).status_code == 401
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_session_requests_wait_for_the_writer_lock_on_the_sql_path_never_the_orm(client, monkeypatch):
+    """While another writer of the process holds SQLite's writer lock, a session start and a
+    completion wait for it in a worker thread on the same plain SQL and answer once it is
+    free; the progress read does not wait at all. None of them falls back to FastAPI's ORM
+    endpoints (which cost 3-5 times the CPU and, under load, kept the lock busier still)."""
+    import threading
+    import time
+
+    from fastapi.routing import APIRoute
+
+    from app.core.db import write_lock
+
+    finished = start_participant(client)
+    label_all(client, finished)
+
+    def no_fallback(*args, **kwargs):
+        raise AssertionError("a session request took FastAPI's ORM endpoint")
+
+    monkeypatch.setattr(APIRoute, "handle", no_fallback)
+    replies: dict[str, object] = {}
+    requests = {
+        "start": lambda: client.post("/api/sessions", json={"platform": "mturk", "consent": True,
+                                                            **mturk_ids("WORKER2", "ASSIGN2")}),
+        "complete": lambda: client.post("/api/complete", headers=finished["headers"]),
+    }
+
+    def send(name: str) -> None:
+        replies[name] = requests[name]()
+
+    with write_lock(client.app.state.engine):
+        threads = [threading.Thread(target=send, args=(name,)) for name in requests]
+        for t in threads:
+            t.start()
+        progress = client.get("/api/session", headers=finished["headers"])
+        time.sleep(0.3)
+        assert progress.status_code == 200 and not replies  # the writes wait, the read does not
+    for t in threads:
+        t.join(timeout=30)
+    assert replies["start"].status_code == 201, replies["start"].text
+    assert replies["complete"].status_code == 200 and replies["complete"].json()["status"] == "completed"
+    assert client.get("/api/session", headers=finished["headers"]).json()["status"] == "completed"

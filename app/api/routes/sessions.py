@@ -60,10 +60,11 @@ class SessionRoute(APIRoute):
             elif sessions is None:
                 outcome = await run_in_threadpool(_progress_or_complete, state.sessionmaker, rs, token,
                                                   self.name == "complete")
-            elif self.name == "read_session":
-                outcome = sessions.progress(rs, token)
             else:
-                outcome = sessions.complete(rs, token)
+                method = sessions.progress if self.name == "read_session" else sessions.complete
+                outcome = method(rs, token)
+                if outcome is None:  # the writer lock or the connection is taken: wait for it in a thread
+                    outcome = await run_in_threadpool(method, rs, token, wait=True)
         except Unauthenticated:
             return await send_json(send, 401, {"detail": UNAUTHENTICATED})
         except SessionConflict as e:
@@ -102,7 +103,10 @@ class SessionRoute(APIRoute):
             elif sessions is None:
                 outcome = await run_in_threadpool(_start_in_session, state.sessionmaker, rs, request, token)
             else:
-                outcome = sessions.start(rs, request.platform, request.platform_ids(), token)
+                ids = request.platform_ids()
+                outcome = sessions.start(rs, request.platform, ids, token)
+                if outcome is None:  # the writer lock or the connection is taken: wait for it in a thread
+                    outcome = await run_in_threadpool(sessions.start, rs, request.platform, ids, token, wait=True)
         except PreviewForbidden as e:
             return await send_json(send, 403, {"detail": str(e)})
         except SessionConflict as e:
