@@ -34,7 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 from sqlalchemy import Integer, String, Text, case, column, exists, func, select, table
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, aliased
 
 from app.core.db import write_transaction
@@ -380,8 +380,11 @@ class DashboardFigures:
         engine = db.get_bind()
 
         def write() -> None:
-            with Session(engine) as own:
-                self._write(own, *snapshot)
+            try:
+                with Session(engine) as own:
+                    self._write(own, *snapshot)
+            except SQLAlchemyError:  # the database went away (shutdown, a dropped test database): a lost
+                pass  # snapshot costs nothing but time, since a restart replays the events after the last one
 
         threading.Thread(target=write, name="dashboard-tallies", daemon=True).start()
 

@@ -332,3 +332,25 @@ def test_the_figures_from_the_worker_process_equal_the_ones_computed_here(client
     np.testing.assert_array_equal(there[0].median_response_ms, here[0].median_response_ms)
     assert there[2] == here[2] and there[1]["response_times"] == here[1]["response_times"]
     np.testing.assert_array_equal(there[1]["order_counts"], here[1]["order_counts"])
+
+
+def test_a_background_snapshot_that_meets_a_database_error_is_dropped_quietly(app, db, monkeypatch):
+    """The tallies' background save runs in a thread of its own; when the database is gone (a
+    shutdown, a dropped database) the snapshot is lost, which a restart makes good by replaying
+    the events after the last one saved, and nothing escapes the thread."""
+    import threading
+
+    from sqlalchemy.exc import OperationalError
+
+    escaped = []
+    monkeypatch.setattr(threading, "excepthook", lambda hook_args: escaped.append(hook_args.exc_value))
+
+    def gone(*args, **kwargs):
+        raise OperationalError("INSERT", {}, Exception("the database went away"))
+
+    monkeypatch.setattr(DashboardFigures, "_write", staticmethod(gone))
+    before = set(threading.enumerate())
+    app.state.dashboard._save(db, in_background=True)
+    for thread in set(threading.enumerate()) - before:
+        thread.join(timeout=10)
+    assert escaped == []
