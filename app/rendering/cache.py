@@ -155,6 +155,8 @@ def _render_into(tmp: Path, study: StudyDefinition, *, width: int, height: int, 
     total = sum(timing.n_frames(len(p.cells) - 1) for p in study.paths)
     try:
         scene = sc.FetchGridScene(study, width, height)
+    except RenderError:  # a study setting the renderer refuses (the inset's place): already one line
+        raise
     except Exception as e:  # noqa: BLE001 - GL and model errors become one line
         raise RenderError(f"cannot create the MuJoCo scene ({backend}): {type(e).__name__}: {e}") from None
     clips, measured = [], []

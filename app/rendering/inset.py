@@ -14,9 +14,12 @@ fixed, so the inset never jumps between frames, clips or the teach atlas's moves
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from app.rendering import scene as sc
+from app.rendering.errors import RenderError
 from app.rendering.framing import grid_corners
 from pipeline.study import StudyCamera, StudyInset
 
@@ -101,6 +104,38 @@ def inset_layout(settings: StudyInset, width: int, height: int) -> tuple[tuple[i
     return (u0, v0, u0 + outer_w, v0 + outer_h), border
 
 
+#: The width the inset's placement is checked at (its height keeps the frame's aspect ratio):
+#: the setting is the study's, not one render size's, so a 64×48 test render whose rounded
+#: border makes the box a few per cent larger is judged as the study's videos are.
+CHECK_WIDTH = 640
+
+
+def covered_by_inset(scene: sc.FetchGridScene, settings: StudyInset) -> list[str]:
+    """What of the grid and the two cubes the inset would cover in the clips' view: [] if nothing.
+
+    Judged on the projection of the grid's top face (the start cell's outline and the
+    gripper's shadow lie on it) and of each cube's whole box, at :data:`CHECK_WIDTH`.
+    """
+    from PIL import Image, ImageDraw
+
+    width, height = CHECK_WIDTH, round(CHECK_WIDTH * scene.height / scene.width)
+    project = dataclasses.replace(scene._projection, width=width, height=height)
+    (u0, v0, u1, v1), _ = inset_layout(settings, width, height)
+    study, n = scene.study, scene.study.grid_size
+    mask = Image.new("1", (width, height))
+    ImageDraw.Draw(mask).polygon([tuple(p) for p in project(grid_corners(n))], fill=1)
+    covered = ["the grid"] if np.asarray(mask)[v0:v1, u0:u1].any() else []
+    side = sc.object_side(n)
+    for name, cell in (("the goal cube", study.goal), ("the distractor cube", study.distractor)):
+        cx, cy = sc.cell_centre(cell, n)[:2]
+        corners = np.array([[cx + dx, cy + dy, z] for dx in (-side / 2, side / 2) for dy in (-side / 2, side / 2)
+                            for z in (sc.TABLE_TOP_Z, sc.TABLE_TOP_Z + sc.GRID_THICKNESS_M + side)])
+        uv = project(corners)
+        if uv[:, 0].max() >= u0 and uv[:, 0].min() < u1 and uv[:, 1].max() >= v0 and uv[:, 1].min() < v1:
+            covered.append(name)
+    return covered
+
+
 class Inset:
     """The overview camera of one scene and its renderer at the inset's display size.
 
@@ -112,6 +147,11 @@ class Inset:
 
         self._mujoco = mujoco
         self.scene = scene
+        covered = covered_by_inset(scene, settings)
+        if covered:
+            raise RenderError(f"the robot's inset ({settings.corner}, {settings.width_fraction:.0%} of the width) "
+                              f"would cover {' and '.join(covered)} with this camera: choose another "
+                              "[camera.inset] corner, a smaller width_fraction, or enabled = false")
         self.box, self.border = inset_layout(settings, scene.width, scene.height)
         u0, v0, u1, v1 = self.box
         self.width, self.height = u1 - u0 - 4 * self.border, v1 - v0 - 4 * self.border

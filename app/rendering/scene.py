@@ -246,7 +246,11 @@ class FetchGridScene:
         if study.camera.inset.enabled:
             from app.rendering.inset import Inset
 
-            self.inset = Inset(self, study.camera.inset)
+            try:
+                self.inset = Inset(self, study.camera.inset)
+            except BaseException:  # a refused setting: give the GL context back before saying so
+                self.renderer.close()
+                raise
 
     def set_camera(self, camera: StudyCamera) -> None:
         """View the scene from ``camera`` from now on (the clips use the study's; the

@@ -279,7 +279,7 @@ def test_the_inset_is_a_study_setting(study):
     configure_gl()
     off = study.model_copy(update={"camera": study.camera.model_copy(update={"inset": StudyInset(enabled=False)})})
     right = study.model_copy(update={"camera": study.camera.model_copy(
-        update={"inset": StudyInset(corner="bottom-right", width_fraction=0.2)})})
+        update={"inset": StudyInset(corner="top-right", width_fraction=0.2)})})
     assert len({study.digest(), off.digest(), right.digest()}) == 3
     for variant in (off, right):
         scene = scene_module.FetchGridScene(variant, 64, 48)
@@ -290,11 +290,37 @@ def test_the_inset_is_a_study_setting(study):
                 assert scene.inset is None and np.array_equal(frame, plain)
                 assert FrameReader(scene).read(frame).under_inset is None
             else:
-                assert scene.inset.box == (64 - 13, 48 - 11, 64, 48)  # 13 px wide, 9×7 inside a 1 px border
-                assert not np.array_equal(frame[-11:, -13:], plain[-11:, -13:])
-                assert np.array_equal(frame[:-11], plain[:-11]) and np.array_equal(frame[:, :-13], plain[:, :-13])
+                assert scene.inset.box == (64 - 13, 0, 64, 11)  # 13 px wide, 9×7 inside a 1 px border
+                assert not np.array_equal(frame[:11, -13:], plain[:11, -13:])
+                assert np.array_equal(frame[11:], plain[11:]) and np.array_equal(frame[:, :-13], plain[:, :-13])
         finally:
             scene.close()
+
+
+@pytest.mark.parametrize("corner, fraction, covered", [("bottom-left", 0.26, "the grid"),
+                                                       ("top-left", 0.4, "the grid"),
+                                                       ("bottom-right", 0.4, "the grid and the goal cube")])
+def test_an_inset_that_would_cover_the_grid_or_a_cube_is_refused_in_one_line(study, corner, fraction, covered):
+    """The study's inset setting is checked against the clips' camera before anything renders:
+    a corner or size whose box meets the grid's face or a cube's box is a RenderError naming
+    what it would cover and the settings that fix it; the paper's setting covers nothing."""
+    from app.rendering.errors import RenderError
+    from app.rendering.inset import covered_by_inset
+    from pipeline.study import StudyInset
+
+    configure_gl()
+    bad = study.model_copy(update={"camera": study.camera.model_copy(
+        update={"inset": StudyInset(corner=corner, width_fraction=fraction)})})
+    with pytest.raises(RenderError) as refused:
+        scene_module.FetchGridScene(bad, 64, 48)
+    message = str(refused.value)
+    assert "\n" not in message and f"would cover {covered} with this camera" in message
+    assert "[camera.inset]" in message
+    scene = scene_module.FetchGridScene(study, 64, 48)
+    try:
+        assert covered_by_inset(scene, study.camera.inset) == []
+    finally:
+        scene.close()
 
 
 def test_the_arm_is_lit_from_the_camera_so_it_reads_as_a_light_arm(framing):
@@ -342,14 +368,15 @@ def test_markers_show_the_start_cell_and_the_cell_under_the_gripper(study):
 
 
 def test_camera_is_a_study_setting(study, tmp_path):
-    from pipeline.study import StudyCamera, default_study_path
+    from pipeline.study import StudyCamera, StudyInset, default_study_path
 
     assert study.camera == StudyCamera()
     upward = tmp_path / "upward.toml"
     upward.write_text(default_study_path().read_text().replace("elevation_deg = -56.0", "elevation_deg = 10.0"))
     with pytest.raises(ValueError, match=r"camera\.elevation_deg: Input should be less than or equal to 0"):
         load_study(upward)
-    moved = study.model_copy(update={"camera": StudyCamera(elevation_deg=-80.0)})
+    # from above the grid fills the frame up to its top corners, so the default inset would cover it
+    moved = study.model_copy(update={"camera": StudyCamera(elevation_deg=-80.0, inset=StudyInset(enabled=False))})
     assert moved.digest() != study.digest()
     configure_gl()
     scenes = [scene_module.FetchGridScene(s, 64, 48) for s in (study, moved)]
@@ -462,6 +489,23 @@ def test_cli_with_a_broken_backend_prints_one_line(tmp_path):
     assert len(lines) == 1 and "apt-get install libegl1 libgl1-mesa-dri" in lines[0] and "libosmesa6" in lines[0]
     assert "MUJOCO_GL=no-such-backend" in lines[0]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_with_an_inset_over_the_grid_prints_one_line_and_renders_nothing(tmp_path):
+    from pipeline.study import default_study_path
+
+    study_file = tmp_path / "inset-below.toml"
+    study_file.write_text(default_study_path().read_text().replace('corner = "top-left"', 'corner = "bottom-left"'))
+    out = tmp_path / "media"
+    done = subprocess.run(
+        [sys.executable, "-m", "app.cli", "render", "--study", str(study_file), "--out", str(out),
+         "--width", "64", "--height", "48"],
+        capture_output=True, text=True, env=dict(os.environ, MUJOCO_GL="egl"),
+    )
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "inset (bottom-left, 26% of the width) would cover the grid" in lines[0], lines
+    assert "Traceback" not in done.stderr and not any(out.rglob("*.mp4"))
 
 
 def test_bad_size_is_a_render_error(study, tmp_path):

@@ -70,3 +70,28 @@ def test_security_headers(client):
     api = client.get("/api/study").headers
     assert "frame-ancestors 'none'" in api["content-security-policy"] and api["x-frame-options"] == "DENY"
     assert api["cache-control"] == "no-store"
+
+
+def test_the_guides_text_alternative_names_the_insets_corner(client, app, monkeypatch):
+    """The instructions' still is described in words, the robot's inset in the corner the
+    study sets, and not at all when the study switches the inset off."""
+    from pipeline.study import StudyInset
+
+    def pages() -> list[str]:
+        return [client.get(PREVIEW).text, client.get("/study?pid=ALT1").text]
+
+    rs = app.state.running_study
+    if not rs.public["guide"]:  # placeholder media have no guide still: name one
+        monkeypatch.setitem(rs.public, "guide", "/media/guide.jpg")
+    for page in pages():
+        assert "Top left, a small picture of the whole robot" in page, page[page.find("<figure"):][:900]
+    study = rs.study
+    for inset, expected in ((StudyInset(corner="top-right"), "Top right, a small picture"),
+                            (StudyInset(enabled=False), None)):
+        rs.study = study.model_copy(update={"camera": study.camera.model_copy(update={"inset": inset})})
+        try:
+            for page in pages():
+                assert ("small picture of the whole robot" in page) == (expected is not None)
+                assert expected is None or expected in page
+        finally:
+            rs.study = study
