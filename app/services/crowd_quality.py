@@ -12,7 +12,7 @@ import multiprocessing.connection
 import os
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import CancelledError, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
@@ -299,6 +299,11 @@ class FiguresWorker:
         return self.call(os.getpid) is not None
 
     @property
+    def closed(self) -> bool:
+        """True once :meth:`close` ran: no computation will be had from it any more."""
+        return self._closed
+
+    @property
     def pid(self) -> int | None:
         """The worker's process id, None when none is running."""
         pool = self._pool
@@ -317,6 +322,8 @@ class FiguresWorker:
                 return pool.submit(function, *args).result(timeout=timeout_s)
             except BrokenProcessPool:  # the worker died (killed, out of memory): a fresh one, once
                 self._discard(pool)
+            except CancelledError:  # close() abandoned it: the server is stopping
+                return None
             except (TimeoutError, OSError, RuntimeError, AttributeError):
                 self._discard(pool)
                 return None

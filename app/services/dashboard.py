@@ -295,6 +295,8 @@ class DashboardFigures:
 
             def compute() -> None:
                 result = self.worker.call(agreement_of_labels, labels)
+                if result is None and self.worker.closed:  # the server is stopping: nobody will read it
+                    return
                 if result is None:  # no worker to be had: here, then, at the same seed
                     result = agreement_of_labels(labels)
                 with self._lock:

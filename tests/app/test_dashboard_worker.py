@@ -96,6 +96,22 @@ def test_a_worker_that_dies_is_replaced():
     assert worker.call(os.getpid) is None  # closed: no new worker
 
 
+def test_a_computation_in_flight_when_the_worker_closes_gives_none_and_raises_nothing():
+    """close() (the server stopping) abandons what the worker was computing: the waiting thread
+    gets None, as for any worker that cannot be had, not a CancelledError."""
+    import threading
+
+    worker = FiguresWorker()
+    assert worker.start() and not worker.closed
+    outcome = []
+    waiting = threading.Thread(target=lambda: outcome.append(worker.call(time.sleep, 30)))
+    waiting.start()
+    time.sleep(0.5)  # the sleep is in the worker now
+    worker.close()
+    waiting.join(timeout=30)
+    assert not waiting.is_alive() and outcome == [None] and worker.closed
+
+
 def refresh_flags(app, db) -> dict:
     """The large-crowd path, due now: start a recomputation, wait for it, return the next overview."""
     dashboard = app.state.dashboard
