@@ -192,17 +192,23 @@ def write(clip=0, step=0, label="good", response_ms=900, *, token=TOKEN_HASH, ma
     return LabelWrite(token, load_study().id, clip, step, label, response_ms, max_revisions)
 
 
-def run_writers(engine, n_writers: int, work):
-    """``asyncio.run(work(*writers))`` with ``n_writers`` writers on ``engine`` (as many server workers), closed after."""
+def run_with(make, n: int, work):
+    """``asyncio.run(work(*made))`` with ``n`` objects from ``make()`` (as many server workers, each with
+    its own connection), each closed (``await x.close()``) after."""
     async def main():
-        writers = [PostgresLabelWriter.for_engine(engine) for _ in range(n_writers)]
+        made = [make() for _ in range(n)]
         try:
-            return await work(*writers)
+            return await work(*made)
         finally:
-            for w in writers:
-                await w.close()
+            for x in made:
+                await x.close()
 
     return asyncio.run(main())
+
+
+def run_writers(engine, n_writers: int, work):
+    """``work(*writers)`` with ``n_writers`` label writers on ``engine`` (see run_with)."""
+    return run_with(lambda: PostgresLabelWriter.for_engine(engine), n_writers, work)
 
 
 @on_postgres

@@ -21,6 +21,7 @@ from app.models import Label, LabelEvent, Participant
 from app.services.labels import LabelWrite, PostgresConnection, PostgresLabelWriter, SessionFinished
 from app.services.participants import (STARTED_ELSEWHERE, PostgresSessions, SessionConflict, complete_session,
                                        current_participant, start_session)
+from tests.app.test_postgres import run_with
 from tests.app.utils.participants import every_action, label_all, mturk_ids, start_participant
 
 on_postgres = pytest.mark.parametrize("database_url", [pytest.param("postgres", marks=pytest.mark.postgres)],
@@ -28,17 +29,8 @@ on_postgres = pytest.mark.parametrize("database_url", [pytest.param("postgres", 
 
 
 def run_workers(app, n_workers: int, work):
-    """``asyncio.run(work(*sessions))`` with ``n_workers`` PostgresSessions on the app's database (as many
-    server workers, each with its own connection), closed after."""
-    async def main():
-        workers = [PostgresSessions.for_engine(app.state.engine) for _ in range(n_workers)]
-        try:
-            return await work(*workers)
-        finally:
-            for w in workers:
-                await w.close()
-
-    return asyncio.run(main())
+    """``work(*sessions)`` with ``n_workers`` PostgresSessions on the app's database (see run_with)."""
+    return run_with(lambda: PostgresSessions.for_engine(app.state.engine), n_workers, work)
 
 
 def participants(app) -> list[Participant]:
