@@ -87,4 +87,5 @@ nav:
       - Command line: reference/cli.md
       - HTTP API: reference/http-api.md
       - Settings: reference/settings.md
+  - Developing: developing.md
   - Benchmarks: benchmarks.md
