@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, ValueError, OSError) as e:
         print(_one_line(e), file=sys.stderr)
         return 2
-    except Exception as e:  # noqa: BLE001 - last resort: never a traceback
+    except Exception as e:  # last resort: never a traceback
         print(f"clear-study: internal error: {type(e).__name__}: {_one_line(e)}", file=sys.stderr)
         return 1
 

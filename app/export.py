@@ -19,7 +19,7 @@ import csv
 import io
 import json
 from collections.abc import Mapping, Sequence
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 
 from sqlalchemy import func, select
 
@@ -67,7 +67,7 @@ def export_tables(db, *, include_debug: bool = False, raw_ids: bool = False, aba
                   now: datetime | None = None) -> tuple[list[dict], list[dict]]:
     """(participant rows, label rows) as export_participant_rows and export_label_rows give them,
     from one read of the tables (the dashboard needs both)."""
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     studies = _studies_by_digest(db)
     actions = {digest: _actions_of(study) for digest, study in studies.items()}
     participant_list = _participants(db, include_debug, abandon_minutes, now)
@@ -131,7 +131,7 @@ def export_participant_rows(db, *, include_debug: bool = False, raw_ids: bool = 
     if latest is None and ids is None:
         return export_tables(db, include_debug=include_debug, raw_ids=raw_ids, abandon_minutes=abandon_minutes,
                              now=now)[0]
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     participants = _participants(db, include_debug, abandon_minutes, now, latest=latest, ids=ids)
     if ids is not None:
         position = {i: k for k, i in enumerate(ids)}

@@ -6,7 +6,7 @@ else refers to a participant by its pseudonym (an HMAC of the platform identity)
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 
 from sqlalchemy import (JSON, BigInteger, Boolean, DateTime, Float, ForeignKey, Index, Integer, String,
                         UniqueConstraint, false)
@@ -18,7 +18,7 @@ FINISHED = ("completed", "submitted", "screened_out")
 
 
 def utcnow() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 class Base(DeclarativeBase):

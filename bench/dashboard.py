@@ -193,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"GET /admin: first {first_ms:.0f} ms; next {args.repeats}: "
           f"p50 {np.percentile(warm_ms, 50):.0f} ms, max {max(warm_ms):.0f} ms")
     print("  variants (computed, not reused): " + ", ".join(f"{path} {ms:.0f} ms" for path, ms in variants.items()))
-    print(f"  Krippendorff's alpha (background bootstrap) on the page after "
+    print("  Krippendorff's alpha (background bootstrap) on the page after "
           + (f"{alpha_s:.1f} s" if alpha_s is not None else "more than 120 s"))
     reloads = f"every {args.reload_every:g} s" if args.reload_every else "in a loop"
     for name, f in (("participants alone", alone), (f"with the dashboard reloaded {reloads}", with_admin)):

@@ -162,7 +162,7 @@ def search(width: int = 320, height: int = 240) -> None:
     # the arm's state in every frame of every clip, replayed under each camera
     states, ends = [], []
     for path in study.paths:
-        for i, _ in enumerate(scene.play(path.cells, timing)):
+        for _ in scene.play(path.cells, timing):
             states.append((scene.data.qpos.copy(), scene.data.qvel.copy(), scene.data.mocap_pos.copy()))
         ends.append(np.array([[*sc.cell_centre(c, study.grid_size), scene.hover_z] for c in path.cells]))
     corners = grid_corners(study.grid_size)

@@ -143,7 +143,7 @@ class KeepAliveClient:
             self._writer.close()
         self._reader = self._writer = None
 
-    async def __aenter__(self) -> "KeepAliveClient":
+    async def __aenter__(self) -> KeepAliveClient:
         return self
 
     async def __aexit__(self, *exc: object) -> None:

@@ -75,7 +75,7 @@ class ThrowawayPostgres:
             tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["(no output)"]
             raise PostgresUnavailable(f"{Path(argv[0]).name} failed: {tail[0]}")
 
-    def start(self) -> "ThrowawayPostgres":
+    def start(self) -> ThrowawayPostgres:
         self.root = Path(tempfile.mkdtemp(prefix="clear-study-pg-"))
         data, sockets = self.root / "data", self.root / "sock"
         sockets.mkdir()
@@ -111,7 +111,7 @@ class ThrowawayPostgres:
         shutil.rmtree(self.root, ignore_errors=True)
         self.root = None
 
-    def __enter__(self) -> "ThrowawayPostgres":
+    def __enter__(self) -> ThrowawayPostgres:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

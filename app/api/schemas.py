@@ -47,7 +47,7 @@ class SessionCreate(BaseModel):
     consent: bool = Field(json_schema_extra={"const": True})
 
     @model_validator(mode="after")
-    def _check(self) -> "SessionCreate":
+    def _check(self) -> SessionCreate:
         if self.consent is not True:
             raise ValueError("consent must be true to start a session")
         missing = [f for f in REQUIRED_IDS.get(self.platform, ()) if not getattr(self, f)]

@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         with session_factory(engine)() as db:
             rows = export_participant_rows(db, raw_ids=True)
-    except Exception as e:  # noqa: BLE001 - a missing or unmigrated database is the user's to fix
+    except Exception as e:  # a missing or unmigrated database is the user's to fix
         raise ValueError(f"cannot read the sessions from {settings.database_url.split('@')[-1]}: "
                          f"{type(e).__name__}; run `clear-study serve` once to create the database") from None
     finally:

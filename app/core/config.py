@@ -84,7 +84,7 @@ class Settings(BaseSettings):
     VIDEO_FPS: int = Field(default=30, ge=5, le=120, description="frames per second of the videos serve renders")
 
     @model_validator(mode="after")
-    def _refuse_default_secrets(self) -> "Settings":
+    def _refuse_default_secrets(self) -> Settings:
         if self.ENVIRONMENT != "development":
             if self.ADMIN_TOKEN is None or self.ADMIN_TOKEN.strip().lower() in DEFAULT_SECRETS:
                 raise ValueError("ADMIN_TOKEN must be set to a non-default secret when ENVIRONMENT=production")

@@ -50,7 +50,7 @@ class ConnectionLimits:
         self.by_client: Counter[str] = Counter()
 
     @classmethod
-    def from_settings(cls) -> "ConnectionLimits":
+    def from_settings(cls) -> ConnectionLimits:
         from app.core.config import get_settings
 
         s = get_settings()

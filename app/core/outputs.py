@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from pathlib import Path
 
 #: DATA_DIR/<this>/<UTC time>/: where clear-study teach-report writes by default and the dashboard looks
@@ -11,7 +11,7 @@ TEACH_REPORT_SUBDIR = "teach-report"
 
 def new_output_dir(root: Path) -> Path:
     """A new directory name ``root/<UTC time>`` (``-2``, ``-3``... if taken); not created."""
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     candidate, n = Path(root) / stamp, 1
     while candidate.exists():
         n += 1

@@ -220,7 +220,7 @@ def _start_worker(study: StudyDefinition, width: int, height: int, fps: int, par
         scene = sc.FetchGridScene(study, width, height)
     except RenderError:  # a study setting the renderer refuses (the inset's place): already one line
         raise
-    except Exception as e:  # noqa: BLE001 - GL and model errors become one line
+    except Exception as e:  # GL and model errors become one line
         raise RenderError(f"cannot create the MuJoCo scene ({backend}): {type(e).__name__}: {e}") from None
     _WORKER.update(scene=scene, timing=sc.ClipTiming(fps, 1, segment_frames(fps) - 1, 0), partial=partial,
                    outcomes=outcome_cells(study))

@@ -157,7 +157,7 @@ def _render_into(tmp: Path, study: StudyDefinition, *, width: int, height: int, 
         scene = sc.FetchGridScene(study, width, height)
     except RenderError:  # a study setting the renderer refuses (the inset's place): already one line
         raise
-    except Exception as e:  # noqa: BLE001 - GL and model errors become one line
+    except Exception as e:  # GL and model errors become one line
         raise RenderError(f"cannot create the MuJoCo scene ({backend}): {type(e).__name__}: {e}") from None
     clips, measured = [], []
     try:

@@ -85,7 +85,7 @@ class ClipEncoder:
         for w in self._writers:
             w.close()
 
-    def __enter__(self) -> "ClipEncoder":
+    def __enter__(self) -> ClipEncoder:
         return self
 
     def __exit__(self, *exc) -> None:

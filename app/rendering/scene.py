@@ -113,7 +113,7 @@ class ClipTiming:
     end_frames: int
 
     @classmethod
-    def for_fps(cls, fps: int, start_s: float = 0.5, action_s: float = 1.0, end_s: float = 0.5) -> "ClipTiming":
+    def for_fps(cls, fps: int, start_s: float = 0.5, action_s: float = 1.0, end_s: float = 0.5) -> ClipTiming:
         return cls(fps, max(1, round(start_s * fps)), max(2, round(action_s * fps)), max(1, round(end_s * fps)))
 
     def n_frames(self, n_actions: int) -> int:
@@ -255,7 +255,6 @@ class FetchGridScene:
     def set_camera(self, camera: StudyCamera) -> None:
         """View the scene from ``camera`` from now on (the clips use the study's; the
         inset's camera is fitted with it, see app.rendering.inset.overview_camera)."""
-        mujoco = self._mujoco
         self.camera.lookat[:] = camera.lookat
         self.camera.distance = camera.distance_m
         self.camera.azimuth = camera.azimuth_deg
@@ -432,7 +431,7 @@ class Projection:
     height: int
 
     @classmethod
-    def of(cls, renderer, width: int, height: int) -> "Projection":
+    def of(cls, renderer, width: int, height: int) -> Projection:
         """The projection of ``renderer``'s scene as last updated (``update_scene``)."""
         import mujoco
 

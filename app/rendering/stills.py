@@ -192,7 +192,7 @@ def write_stills(study: StudyDefinition, out_dir: Path, *, width: int, height: i
         "Made by `clear-study render --stills`; not in git. Fig. 5 of the paper: \"Each row shows a video",
         "clip of the robot moving toward one of two goals, using two different trajectories.\"",
         "",
-        f"![Both cubes and a good and a bad move](guide.png)",
+        "![Both cubes and a good and a bad move](guide.png)",
         "",
         f"The instructions' still: the {study.objects[told].name} (judged by) and the "
         f"{study.objects[other].name}, a good and a bad first move, and top left the whole robot at its table.",

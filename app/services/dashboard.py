@@ -29,7 +29,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timedelta, UTC
 from typing import NamedTuple
 
 import numpy as np
@@ -185,7 +185,7 @@ class DashboardFigures:
                 flag: str | None = None, page: int = 1) -> dict:
         """Status counts, the newest participants' progress, per-action label shares and the quality
         overview (app.services.overview.study_overview; ``flag`` and ``page`` pick its table rows)."""
-        now = now or datetime.now(timezone.utc)
+        now = now or datetime.now(UTC)
         with self._lock:
             self._follow(db)
             by_action = {key: Counter() for key in self._rs.actions}

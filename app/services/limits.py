@@ -74,7 +74,7 @@ class SessionStartLimits:
         self.per_id = per_id
 
     @classmethod
-    def from_settings(cls, settings) -> "SessionStartLimits":
+    def from_settings(cls, settings) -> SessionStartLimits:
         return cls(TokenBuckets(settings.SESSION_RATE_PER_CLIENT, settings.SESSION_BURST_PER_CLIENT),
                    TokenBuckets(settings.SESSION_RATE_PER_ID, settings.SESSION_BURST_PER_ID))
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Sequence
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 
 import numpy as np
 
@@ -150,7 +150,7 @@ def human_time(iso: str | None, now: datetime | None = None) -> str:
     if not iso:
         return "–"
     t = datetime.fromisoformat(iso.replace("Z", "+00:00"))
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     ago = max(0.0, (now - t).total_seconds())
     if ago < 60:
         when = "just now"

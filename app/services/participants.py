@@ -7,7 +7,7 @@ import sqlite3
 import threading
 import uuid
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timedelta, UTC
 
 from sqlalchemy import Engine, func, select, text, update
 from sqlalchemy.exc import IntegrityError
@@ -311,7 +311,7 @@ def seconds_since(start: datetime, now: datetime) -> float:
 
 def as_utc(t: datetime) -> datetime:
     """SQLite returns naive datetimes; everything stored is UTC."""
-    return t.replace(tzinfo=timezone.utc) if t.tzinfo is None else t.astimezone(timezone.utc)
+    return t.replace(tzinfo=UTC) if t.tzinfo is None else t.astimezone(UTC)
 
 
 def label_dicts(rows) -> list[dict]:

@@ -7,7 +7,7 @@ import os
 
 import random
 from collections import Counter
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timedelta, UTC
 
 import numpy as np
 import pytest
@@ -59,7 +59,7 @@ def incremental(app, include_debug: bool, now: datetime, abandon_minutes: int = 
 
 def test_incremental_figures_follow_new_labels_changes_and_statuses(client, app, monkeypatch):
     monkeypatch.setattr("app.services.dashboard.STATUS_REFRESH_S", 0.0)  # status counts: no caching here
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     assert incremental(app, False, now) == from_export_rows(app, False, now)  # empty study
     first = start_participant(client, **mturk_ids("D1", "A1"))
     label_all(client, first, "good")
@@ -94,7 +94,7 @@ def test_the_dashboard_lists_the_newest_participants_first(client):
 
 
 def test_status_counts_are_cached_for_a_few_seconds(client, app):
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     assert incremental(app, False, now)["by_status"]["started"] == 0
     start_participant(client, **mturk_ids("C1", "A1"))
     assert incremental(app, False, now)["by_status"]["started"] == 0  # not counted again within STATUS_REFRESH_S
@@ -104,7 +104,7 @@ def test_status_counts_are_cached_for_a_few_seconds(client, app):
 def test_a_restarted_server_carries_on_from_the_saved_tallies(client, app):
     first = start_participant(client, **mturk_ids("R1", "A1"))
     label_all(client, first, "good")
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     incremental(app, False, now)  # counts, then saves the tallies and the last event id
     label_all(client, start_participant(client, **mturk_ids("R2", "A2")), "bad", skip=6)
     app.state.dashboard = DashboardFigures(app.state.running_study)  # what a restart builds
@@ -122,7 +122,7 @@ def test_migration_0003_counts_the_labels_that_were_there(tmp_path, app, client)
     command.downgrade(config, "0001")
     command.upgrade(config, "head")
     app.state.dashboard = DashboardFigures(app.state.running_study)
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     assert incremental(app, False, now) == from_export_rows(app, False, now)
     assert incremental(app, False, now)["n_labels"] == analysed()
 
@@ -231,7 +231,7 @@ def test_the_quality_overview_equals_quality_flags_over_the_full_export(settings
                        media=app.state.running_study.media)
     try:
         with TestClient(other) as unsure:
-            now = datetime.now(timezone.utc)
+            now = datetime.now(UTC)
             play_random_crowd(unsure, rng, "a", 10)
             for include_debug in (False, True):
                 assert_overview_is_the_exports(other, include_debug, now)
@@ -292,7 +292,7 @@ def test_the_agreement_of_a_large_crowd_is_computed_in_the_background_and_shows_
 def test_a_large_crowds_flags_are_recomputed_at_most_every_quality_refresh_s(client, app, monkeypatch):
     monkeypatch.setattr("app.services.dashboard.EXACT_QUALITY_ROWS", 0)
     monkeypatch.setattr("app.services.dashboard.QUALITY_REFRESH_S", 3600.0)
-    now = datetime.now(timezone.utc)
+    now = datetime.now(UTC)
     label_each(client, start_participant(client, **mturk_ids("QR1", "A1")), careful)
     with app.state.sessionmaker() as db:
         dashboard = app.state.dashboard

@@ -74,10 +74,10 @@ def test_download_endpoints(client):
 
 
 def test_abandoned_status_is_computed_from_inactivity(client, db):
-    from datetime import datetime, timedelta, timezone
+    from datetime import UTC, datetime, timedelta
 
     start_participant(client)
-    later = datetime.now(timezone.utc) + timedelta(minutes=31)
+    later = datetime.now(UTC) + timedelta(minutes=31)
     assert export_participant_rows(db, now=later)[0]["status"] == "abandoned"
     assert export_participant_rows(db)[0]["status"] == "started"
 

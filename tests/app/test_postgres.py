@@ -128,7 +128,7 @@ def test_concurrent_different_puts_keep_the_revision_history_exact(engine, parti
     """
     labels = ["good", "bad"] * 4
     for clip in range(4):
-        race(engine, len(labels), lambda db, i: save_label(db, participant_id, clip, 0, labels[i], 500 + i))
+        race(engine, len(labels), lambda db, i, clip=clip: save_label(db, participant_id, clip, 0, labels[i], 500 + i))
     rows = {r.clip: r for r in rows_for(engine, participant_id, Label)}
     assert sorted(rows) == [0, 1, 2, 3]
     for clip, row in rows.items():

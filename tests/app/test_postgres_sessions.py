@@ -12,7 +12,6 @@ import asyncio
 import psycopg
 import pytest
 import sqlalchemy as sa
-from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
 from app.core.faults import RETRY_AFTER_S, STORAGE_FAULT_DETAIL

@@ -53,7 +53,7 @@ class FakeProlific:
                     return False
                 return True
 
-            def do_GET(self):  # noqa: N802 - http.server's name
+            def do_GET(self):  # http.server's name
                 if not self._authorised():
                     return
                 path, _, query = self.path.partition("?")
@@ -66,7 +66,7 @@ class FakeProlific:
                 nxt = {"href": f"http://127.0.0.1:{fake.port}{path}?page={page + 1}"} if more else {"href": None}
                 self._send(200, {"results": chunk, "_links": {"next": nxt}, "meta": {"count": len(items)}})
 
-            def do_POST(self):  # noqa: N802
+            def do_POST(self):
                 if not self._authorised():
                     return
                 body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))

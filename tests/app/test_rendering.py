@@ -142,7 +142,7 @@ def test_both_cubes_and_the_grippers_cell_are_visible_in_every_frame(framing, st
     _, readings, _, _ = framing
     frame_px = FRAMING_SIZE[0] * FRAMING_SIZE[1]
     for name, frames in readings.items():
-        for k, (r, grip) in enumerate(frames):
+        for k, (r, _grip) in enumerate(frames):
             assert min(r.object_pixels.values()) >= 0.005 * frame_px, (name, k, r.object_pixels)
             assert r.gripper_cell_visible, (name, k, r.gripper_cell)
 

@@ -22,7 +22,7 @@ def complete_participants(client, n: int) -> None:
     for i in range(n):
         session = start_participant(client, "synthetic", worker_id=f"W{i}")
         # by the told goal or by the true goal: no participant the study's quality rules exclude
-        label_each(client, session, lambda a: "good" if (a.oracle_good if i % 2 else a.told_good) else "bad")
+        label_each(client, session, lambda a, i=i: "good" if (a.oracle_good if i % 2 else a.told_good) else "bad")
         assert client.post("/api/complete", headers=session["headers"]).status_code == 200
 
 
@@ -40,7 +40,7 @@ def test_no_classifiers_and_no_replay_yet(replay_client):
     assert "CLEAR replay of the labels" in page and "No pretrained classifiers yet" in page
 
 
-def test_dashboard_replay_runs_in_the_background_and_is_shown(replay_client, settings, classifiers_dir):
+def test_dashboard_replay_runs_in_the_background_and_is_shown(replay_client, settings, classifiers_dir):  # noqa: F811 - the imported fixture
     shutil.copytree(classifiers_dir, settings.DATA_DIR / "classifiers")
     complete_participants(replay_client, 3)
     r = replay_client.post("/admin/replay", headers=admin_headers())
@@ -68,7 +68,7 @@ def test_dashboard_replay_runs_in_the_background_and_is_shown(replay_client, set
     assert "Net turned from wrong to right" in page
 
 
-def test_form_post_redirects_and_a_failure_is_reported(replay_client, settings, classifiers_dir):
+def test_form_post_redirects_and_a_failure_is_reported(replay_client, settings, classifiers_dir):  # noqa: F811 - the imported fixture
     shutil.copytree(classifiers_dir, settings.DATA_DIR / "classifiers")
     r = replay_client.post("/admin/replay", headers=admin_headers(), data={"go": "1"}, follow_redirects=False)
     assert r.status_code == 303 and r.headers["location"] == "/admin#replay"

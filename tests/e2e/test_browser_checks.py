@@ -129,7 +129,7 @@ def test_practice_comprehension_failed_once_catch_trials_and_completion(server, 
     (outcome, attempts, passed, status), = rows(db_path, f"SELECT outcome, comprehension_attempts, "
                                                        f"comprehension_passed, status {mine}")
     assert (outcome, attempts, passed, status) == ("completed", 2, 1, "submitted")
-    labels = f"FROM labels JOIN participants ON labels.participant_id = participants.id WHERE raw_ids LIKE '%P-E2E\"%'"
+    labels = "FROM labels JOIN participants ON labels.participant_id = participants.id WHERE raw_ids LIKE '%P-E2E\"%'"
     assert rows(db_path, f"SELECT COUNT(*) {labels}")[0][0] == len(told)
     catch_labels = rows(db_path, f"SELECT clip, label {labels} AND clip IN ({','.join(map(str, catch))})")
     assert {c: lab for c, lab in catch_labels} == {c: "good" if told[(c, 0)] else "bad" for c in catch}

@@ -36,7 +36,7 @@ class SubmitCapture(BaseHTTPRequestHandler):
 
     received: list[tuple[str, dict]] = []
 
-    def do_POST(self):  # noqa: N802 - http.server's naming
+    def do_POST(self):  # http.server's naming
         length = int(self.headers.get("Content-Length", 0))
         form = parse_qs(self.rfile.read(length).decode())
         SubmitCapture.received.append((self.path, {k: v[0] for k, v in form.items()}))

@@ -8,7 +8,6 @@ read-only database, missing or truncated videos), and workers that exit with the
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import socket
 import subprocess

@@ -105,7 +105,7 @@ def test_verdicts_follow_from_their_numbers(report):
         # (d): the accuracy after filtering is above the paper's 57.5 %, its CI's lower end included
         human = d["checks"]["ground_truths"]
         assert list(human) == ["manhattan", "chebyshev", "path"]
-        for gt, c in human.items():
+        for c in human.values():
             assert c["instances"] == 3 * 12  # classifiers x labelled actions
             assert 0.0 <= c["discard_rate"] <= 1.0
             assert c["holds"] == (c["accuracy_after_ci95"][0] is not None and c["accuracy_after_ci95"][0] > PAPER_ACCURACY_BEFORE)

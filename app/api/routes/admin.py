@@ -8,7 +8,7 @@ the token (app.core.security.admin_session_cookie). No URL ever carries the toke
 from __future__ import annotations
 
 import time
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from typing import Literal, Annotated
 
 from fastapi import APIRouter, Depends, Form, HTTPException, Query, Request
@@ -79,7 +79,7 @@ def dashboard(request: Request, db: SessionDep, rs: RunningStudyDep, settings: S
         context = {"study": rs.study, "figures": figures, "overview": figures["overview"],
                    "include_debug": include_debug, "abandon_minutes": minutes, "refresh": refresh,
                    "filters": filter_names(), "now": time.time(),
-                   "updated": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+                   "updated": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
         return templates.TemplateResponse(request=request, name="admin/dashboard.html", context=context).body
 
     dashboard_cache = request.app.state.dashboard

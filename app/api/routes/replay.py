@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import threading
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from pathlib import Path
 
 from fastapi import APIRouter, BackgroundTasks, Depends, HTTPException, Request
@@ -54,7 +54,7 @@ def _job(request: Request) -> dict:
 
 
 def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds").replace("+00:00", "Z")
+    return datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
 
 
 def _run_job(app, out: Path, job: dict) -> None:
@@ -70,7 +70,7 @@ def _run_job(app, out: Path, job: dict) -> None:
         replay_to_directory(rows, {"source": "database", "database": "the server's DATABASE_URL"},
                             Path(settings.DATA_DIR) / CLASSIFIERS_SUBDIR, out)
         outcome = {"state": "done", "error": None}
-    except Exception as e:  # noqa: BLE001 - the dashboard shows the one-line reason
+    except Exception as e:  # the dashboard shows the one-line reason
         outcome = {"state": "failed", "error": " ".join(str(e).split()) or type(e).__name__}
     with _lock:
         job.update(outcome, finished_at=_now())
