@@ -17,36 +17,39 @@ Conventions where the formulas are undefined:
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 from scipy.special import log_expit, logit
 
 
-def _per_row(value, ndim: int) -> np.ndarray:
+def _per_row(value: npt.ArrayLike, ndim: int) -> np.ndarray:
     """Broadcast a scalar or a ``(...,)`` per-row value against ``(..., A)`` arrays."""
     value = np.asarray(value, dtype=np.float64)
     return value.reshape(value.shape + (1,) * (ndim - value.ndim)) if value.ndim else value
 
 
-def boltzmann_log_weights(q: np.ndarray, tau) -> np.ndarray:
+def boltzmann_log_weights(q: npt.ArrayLike, tau: npt.ArrayLike) -> np.ndarray:
     """``(..., A)``: log of unnormalised Pr_q, shifted so each row's maximum is 0.
 
     ``q``: ``(..., A)`` Q-values; ``tau``: temperature, scalar or ``(...,)``, > 0.
     """
     q = np.asarray(q, dtype=np.float64)
     with np.errstate(over="ignore"):  # a gap over a tiny τ is -inf: probability 0, as it should be
-        return (q - q.max(axis=-1, keepdims=True)) / _per_row(tau, q.ndim)
+        shifted: np.ndarray = (q - q.max(axis=-1, keepdims=True)) / _per_row(tau, q.ndim)
+    return shifted
 
 
-def feedback_log_probs(delta, logit_c) -> np.ndarray:
+def feedback_log_probs(delta: npt.ArrayLike, logit_c: npt.ArrayLike) -> np.ndarray:
     """log Pr_c = log expit(Δ·logit C) elementwise (broadcasting), with Δ = 0 giving log 1/2
     for every C, C = 0 and C = 1 (logit ±inf) included."""
     delta = np.asarray(delta, dtype=np.float64)
     logit_c = np.asarray(logit_c, dtype=np.float64)
     scaled = np.zeros(np.broadcast_shapes(delta.shape, logit_c.shape))
     np.multiply(delta, logit_c, out=scaled, where=delta != 0)  # never forms 0·inf
-    return log_expit(scaled)
+    log_pc: np.ndarray = log_expit(scaled)  # scipy is untyped
+    return log_pc
 
 
-def feedback_log_weights(delta: np.ndarray, logit_c) -> np.ndarray:
+def feedback_log_weights(delta: npt.ArrayLike, logit_c: npt.ArrayLike) -> np.ndarray:
     """``(..., A)``: log Pr_c for each action, shifted so each row's maximum is 0.
 
     ``delta``: ``(..., A)`` feedback sums Δ (any real values); ``logit_c``: log(C/(1-C)),
@@ -63,9 +66,9 @@ def feedback_log_weights(delta: np.ndarray, logit_c) -> np.ndarray:
     return log_pc
 
 
-def policy_shaping_log_weights(q: np.ndarray, tau, delta: np.ndarray, logit_c) -> np.ndarray:
+def policy_shaping_log_weights(q: npt.ArrayLike, tau: npt.ArrayLike, delta: npt.ArrayLike, logit_c: npt.ArrayLike) -> np.ndarray:
     """``(..., A)``: log of unnormalised Pr_p = Pr_q·Pr_c, each row's maximum 0."""
-    log_w = boltzmann_log_weights(q, tau) + feedback_log_weights(delta, logit_c)
+    log_w: np.ndarray = boltzmann_log_weights(q, tau) + feedback_log_weights(delta, logit_c)
     log_w -= log_w.max(axis=-1, keepdims=True)
     return log_w
 
@@ -73,15 +76,16 @@ def policy_shaping_log_weights(q: np.ndarray, tau, delta: np.ndarray, logit_c) -
 def normalise_log_weights(log_w: np.ndarray) -> np.ndarray:
     """``(..., A)`` probabilities from log weights whose row maximum is 0."""
     w = np.exp(log_w)
-    return w / w.sum(axis=-1, keepdims=True)
+    probs: np.ndarray = w / w.sum(axis=-1, keepdims=True)
+    return probs
 
 
-def boltzmann_probs(q: np.ndarray, tau) -> np.ndarray:
+def boltzmann_probs(q: npt.ArrayLike, tau: npt.ArrayLike) -> np.ndarray:
     """``(..., A)`` Pr_q(a|s) = exp(Q/τ) / Σ exp(Q/τ)."""
     return normalise_log_weights(boltzmann_log_weights(q, tau))
 
 
-def policy_shaping_probs(q: np.ndarray, tau, delta: np.ndarray, c) -> np.ndarray:
+def policy_shaping_probs(q: npt.ArrayLike, tau: npt.ArrayLike, delta: npt.ArrayLike, c: npt.ArrayLike) -> np.ndarray:
     """``(..., A)`` Pr_p(a|s) ∝ Pr_q(a|s)·Pr_c(a|s) for trust ``c`` in [0, 1] (scalar or ``(...,)``)."""
     c = np.asarray(c, dtype=np.float64)
     if np.any((c < 0) | (c > 1)) or np.any(np.isnan(c)):
@@ -89,7 +93,7 @@ def policy_shaping_probs(q: np.ndarray, tau, delta: np.ndarray, c) -> np.ndarray
     return normalise_log_weights(policy_shaping_log_weights(q, tau, delta, logit(c)))
 
 
-def sample_from_log_weights(log_w: np.ndarray, u) -> np.ndarray:
+def sample_from_log_weights(log_w: np.ndarray, u: npt.ArrayLike) -> np.ndarray:
     """``(...,)`` int64 action indices drawn by inverse-CDF sampling.
 
     ``log_w``: ``(..., A)`` log weights with row maximum 0; ``u``: ``(...,)`` uniforms in [0, 1).
@@ -101,4 +105,5 @@ def sample_from_log_weights(log_w: np.ndarray, u) -> np.ndarray:
     """
     cumulative = np.cumsum(np.exp(log_w), axis=-1)
     threshold = np.asarray(u) * cumulative[..., -1]
-    return (cumulative <= threshold[..., None]).sum(axis=-1)
+    chosen: np.ndarray = (cumulative <= threshold[..., None]).sum(axis=-1)
+    return chosen

@@ -15,6 +15,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -108,7 +110,7 @@ def build_table(study: StudyDefinition, checks: Sequence[ParticipantChecks],
     )
 
 
-def participant_columns(report: "QualityReport", rows: Sequence[int] | None = None) -> list[dict]:
+def participant_columns(report: QualityReport, rows: Sequence[int] | None = None) -> list[dict[str, Any]]:
     """The figures and flags of every participant (or of the participant indices ``rows``, in that
     order) as export columns (see the data dictionary).
 
@@ -220,7 +222,7 @@ def quality_flags(table: QualityTable, rules: QualityRules) -> QualityReport:
     pattern = np.zeros(n, dtype=np.int64)
     for bit, name in enumerate(excluding):
         pattern |= flags[name].astype(np.int64) << bit
-    names = {int(m): [name for bit, name in enumerate(excluding) if m >> bit & 1] for m in np.unique(pattern)}
+    names: dict[int, list[str]] = {int(m): [name for bit, name in enumerate(excluding) if m >> bit & 1] for m in np.unique(pattern)}
     reasons = [names[m] for m in pattern.tolist()]
     return QualityReport(median_response_ms=median, share_below_floor=share, catch_failures=catch_failures,
                          catch_answered=catch_answered, agreement=agreement, agreement_n=agreement_n,
@@ -335,7 +337,7 @@ def krippendorff_alpha(matrix: np.ndarray, *, seed: int, n_resamples: int = 1000
     return Agreement(alpha=alpha, ci95=ci, n_raters=n_raters, n_units=n_units, n_resamples=n_resamples, seed=seed)
 
 
-def _alpha_or_none(krippendorff, counts: np.ndarray) -> float | None:
+def _alpha_or_none(krippendorff: ModuleType, counts: np.ndarray) -> float | None:
     """Alpha of ``counts`` (units x values); None when it is 0/0 (no pairable unit, or one value)."""
     pairable = counts[counts.sum(axis=1) >= 2]
     if counts.shape[1] < 2 or (pairable.sum(axis=0) > 0).sum() < 2:

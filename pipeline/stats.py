@@ -14,6 +14,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+import numpy.typing as npt
 import scipy.integrate
 import scipy.stats
 
@@ -30,7 +31,8 @@ def auc(returns: np.ndarray) -> np.ndarray:
     returns = np.asarray(returns, dtype=np.float64)
     if returns.shape[-1] < 2:
         raise ValueError("the AUC needs at least 2 episodes")
-    return scipy.integrate.trapezoid(returns, dx=1.0, axis=-1)
+    area: np.ndarray = scipy.integrate.trapezoid(returns, dx=1.0, axis=-1)  # scipy is untyped
+    return area
 
 
 def bootstrap_mean_ci(values: np.ndarray, seed: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -125,7 +127,7 @@ def welch_p(a: np.ndarray, b: np.ndarray) -> float | None:
 # --- helpers of the replay's bootstrap (pipeline.replay, pipeline.baselines) -------------------
 
 
-def ratio(numerator, denominator) -> np.ndarray:
+def ratio(numerator: npt.ArrayLike, denominator: npt.ArrayLike) -> np.ndarray:
     """``numerator / denominator`` elementwise, NaN where the denominator is 0."""
     numerator, denominator = np.broadcast_arrays(np.asarray(numerator, dtype=np.float64), np.asarray(denominator, dtype=np.float64))
     out = np.full(numerator.shape, np.nan)
@@ -207,4 +209,5 @@ def joint_bootstrap_sums(values: np.ndarray, seed: int, n_resamples: int) -> np.
     by_row = _draw_counts(participants, row_kind, row_first.size)  # (B, U)
     by_column = _draw_counts(classifiers, column_kind, column_first.size)  # (B, V)
     over_rows = (by_row @ distinct.reshape(row_first.size, -1)).reshape(n_resamples, column_first.size, n_stats)
-    return np.einsum("bvs,bv->bs", over_rows, by_column)
+    stats: np.ndarray = np.einsum("bvs,bv->bs", over_rows, by_column)
+    return stats

@@ -16,7 +16,7 @@ import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -71,7 +71,7 @@ class StudyConsent(_Frozen):
     ethics_approval: str = Field(min_length=1, description="approving body and reference, e.g. 'IRB 2026-041'")
 
     @model_validator(mode="after")
-    def _pseudonymous(self) -> "StudyConsent":
+    def _pseudonymous(self) -> StudyConsent:
         # Platform IDs are stored (hashed into a pseudonym, raw for payment), so the data
         # are pseudonymous; promising anonymity would be false.
         if re.search(r"\banonym", self.text, re.IGNORECASE):
@@ -89,7 +89,7 @@ class ComprehensionCheck(_Frozen):
     attempts: int = Field(default=2, ge=1, le=10, description="answers allowed before the participant is screened out")
 
     @model_validator(mode="after")
-    def _check(self) -> "ComprehensionCheck":
+    def _check(self) -> ComprehensionCheck:
         if self.correct >= len(self.choices):
             raise ValueError(f"correct={self.correct} but there are only {len(self.choices)} choices")
         if len(set(self.choices)) != len(self.choices):
@@ -115,7 +115,7 @@ class QualityRules(_Frozen):
         description="flags that end a completed session with the 'failed_checks' outcome (and its code)")
 
     @model_validator(mode="after")
-    def _outcome_flags_are_the_participants_own(self) -> "QualityRules":
+    def _outcome_flags_are_the_participants_own(self) -> QualityRules:
         # the outcome is decided when the session completes, from that session alone
         if "low_agreement" in self.failed_checks:
             raise ValueError("failed_checks cannot use low_agreement: it depends on participants still to come")
@@ -135,7 +135,8 @@ class CompletionCodes(_Frozen):
     failed_checks: str = Field(pattern=CODE_PATTERN)
 
     def of(self, outcome: Outcome) -> str:
-        return getattr(self, outcome)
+        code: str = getattr(self, outcome)
+        return code
 
 
 class ConnectRedirects(_Frozen):
@@ -250,7 +251,7 @@ class StudyDefinition(_Frozen):
     teach: TeachSettings | None = Field(default=None, description="the teach mode's settings (mode = 'teach')")
 
     @model_validator(mode="after")
-    def _check(self) -> "StudyDefinition":
+    def _check(self) -> StudyDefinition:
         n = self.grid_size
         if self.mode == "label" and self.teach is not None:
             raise ValueError("a [teach] table needs mode = 'teach'")
@@ -309,7 +310,7 @@ class StudyDefinition(_Frozen):
         """Indices into ``paths`` of the clips of ``role``, in file order."""
         return [i for i, p in enumerate(self.paths) if p.role == role]
 
-    def labelled_actions(self, ground_truth: str = "manhattan") -> list["LabelledAction"]:
+    def labelled_actions(self, ground_truth: str = "manhattan") -> list[LabelledAction]:
         """The analysed actions, in clip order: one per step of each ``main`` path.
 
         ``ground_truth`` (one of :data:`GROUND_TRUTHS`, see :func:`move_is_correct`)
@@ -318,7 +319,7 @@ class StudyDefinition(_Frozen):
         """
         return [a for a in self.shown_actions(ground_truth) if a.role == "main"]
 
-    def shown_actions(self, ground_truth: str = "manhattan") -> list["LabelledAction"]:
+    def shown_actions(self, ground_truth: str = "manhattan") -> list[LabelledAction]:
         """Every action participants label (practice and catch clips included), in clip order.
 
         The "path" ground truth reads only the main clips: a practice or catch clip is not
@@ -450,19 +451,19 @@ def move_is_correct(
     Raises ValueError on an unknown ``ground_truth``.
     """
     check_ground_truth(ground_truth)
-    cell, next_cell, target = tuple(cell), tuple(next_cell), tuple(target)
+    here, there, goal = tuple(cell), tuple(next_cell), tuple(target)
     if ground_truth == "path":
-        move = (cell, next_cell)
+        move = (here, there)
         return any(
-            tuple(p[-1]) == target and move in {(tuple(a), tuple(b)) for a, b in zip(p, p[1:])}
+            tuple(p[-1]) == goal and move in {(tuple(a), tuple(b)) for a, b in zip(p, p[1:])}
             for p in paths
         )
     norm = _NORMS[ground_truth]
-    return norm(next_cell[0] - target[0], next_cell[1] - target[1]) < norm(cell[0] - target[0], cell[1] - target[1])
+    return norm(there[0] - goal[0], there[1] - goal[1]) < norm(here[0] - goal[0], here[1] - goal[1])
 
 
 #: Distance of an offset ``(dx, dy)`` (cells) for the two metric ground truths.
-_NORMS = {
+_NORMS: dict[str, Callable[[int, int], int]] = {
     "manhattan": lambda dx, dy: abs(dx) + abs(dy),
     "chebyshev": lambda dx, dy: max(abs(dx), abs(dy)),
 }

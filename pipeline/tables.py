@@ -11,6 +11,7 @@ import csv
 import io
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from pipeline.placements import paper_placements, placement_label
 
@@ -34,13 +35,13 @@ class TableRow:
     ps_max_C: float | None
 
 
-def table1_rows(results: Sequence[dict], grid: int) -> list[TableRow]:
+def table1_rows(results: Sequence[dict[str, Any]], grid: int) -> list[TableRow]:
     """Rows in the paper's placement order (other placements after, in input order).
 
     PS-min and PS-max are the Policy Shaping algorithms (every ``ps-*``,
     ps-pstar included) with the lowest and highest mean AUC at that placement.
     """
-    by_placement: dict[tuple[int, int], list[dict]] = {}
+    by_placement: dict[tuple[int, int], list[dict[str, Any]]] = {}
     for r in results:
         by_placement.setdefault(tuple(r["placement"]), []).append(r)
     paper = [p for p in paper_placements(grid) if p in by_placement]

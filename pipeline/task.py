@@ -122,14 +122,16 @@ class ReachTask:
         """``(S, A, 2)`` int64: the cell each task action leads to (off-grid moves: :attr:`off_grid`)."""
         moved = self.cells[:, None, :] + DELTAS[list(self.actions)][None, :, :]
         if self.off_grid == "slide":
-            return np.clip(moved, 0, self.grid - 1)
+            slid: np.ndarray = np.clip(moved, 0, self.grid - 1)
+            return slid
         inside = ((moved >= 0) & (moved < self.grid)).all(axis=2, keepdims=True)
         return np.where(inside, moved, self.cells[:, None, :])
 
     @cached_property
     def next_state(self) -> np.ndarray:
         """``(S, A)`` int64: the state index each task action leads to."""
-        return self.outcome_cells[..., 0] * self.grid + self.outcome_cells[..., 1]
+        state: np.ndarray = self.outcome_cells[..., 0] * self.grid + self.outcome_cells[..., 1]
+        return state
 
     @cached_property
     def reward(self) -> np.ndarray:
