@@ -405,7 +405,7 @@ def select_labels(
     """Validate export rows against ``study`` and apply the exclusion rules.
 
     ``rows`` are the server's label-export rows (CSV strings, JSON values or
-    :func:`app.export.export_label_rows` dicts). Raises ValueError (one line,
+    :func:`app.services.export.export_label_rows` dicts). Raises ValueError (one line,
     naming ``source`` and the row) on a missing column, a bad value, a duplicate
     or a row that does not match the study's labelled actions. Practice and catch
     rows are not replayed; with the checks' columns (exports since issue #12) the

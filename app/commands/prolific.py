@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.core.config import load_settings
     from app.core.db import make_engine, session_factory
-    from app.export import export_participant_rows
+    from app.services.export import export_participant_rows
     from app.services.prolific import API_BASE, TOKEN_ENV, Ledger, ProlificClient, decide
     from pipeline.study import load_study
 

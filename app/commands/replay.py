@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def rows_from_database(url: str, include_debug: bool, abandon_minutes: int = 30) -> list[dict]:
     """The label export rows of the database at ``url``, read with the server's own export function."""
     from app.core.db import existing_database
-    from app.export import export_label_rows
+    from app.services.export import export_label_rows
 
     with existing_database(url, "the study's labels") as db:
         return export_label_rows(db, include_debug=include_debug, abandon_minutes=abandon_minutes)

@@ -38,7 +38,7 @@ from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, aliased
 
 from app.core.db import write_transaction
-from app.export import export_participant_rows
+from app.services.export import export_participant_rows
 from app.models import Label, LabelEvent, Participant
 from app.services.crowd_quality import CrowdQuality, FiguresWorker, agreement_of, agreement_of_labels, plain_rows
 from app.services.overview import crowd_figures, quality_page, status_lines, study_overview

@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-from app.export import export_label_rows, export_participant_rows
+from app.services.export import export_label_rows, export_participant_rows
 from app.main import create_app
 from app.models import Participant
 from pipeline.replay import select_labels
@@ -229,7 +229,7 @@ def test_data_dictionary_describes_every_export_column(client):
     import json
     from pathlib import Path
 
-    from app.export import LABEL_FIELDS, data_dictionary_markdown, participant_fields
+    from app.services.export import LABEL_FIELDS, data_dictionary_markdown, participant_fields
 
     data = client.get("/admin/export/data-dictionary.json", headers=admin_headers()).json()
     assert [c["column"] for c in data["labels"]] == list(LABEL_FIELDS)

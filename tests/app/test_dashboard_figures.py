@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import text
 
 from app.core.db import alembic_config
-from app.export import export_label_rows, export_participant_rows
+from app.services.export import export_label_rows, export_participant_rows
 from app.main import create_app
 from app.services import overview
 from app.services.crowd_quality import ALPHA_RESAMPLES, ALPHA_SEED

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from app.export import (
+from app.services.export import (
     LABEL_FIELDS, PLAYBACK_FAILURE_FIELDS, export_label_rows, export_participant_rows, export_playback_failures,
 )
 from pipeline.study import load_study
@@ -98,7 +98,7 @@ def test_raw_ids_that_a_spreadsheet_would_run_are_escaped_in_csv(client, worker)
 
 
 def test_csv_cells_leave_numbers_and_plain_text_alone():
-    from app.export import csv_cell
+    from app.services.export import csv_cell
 
     assert [csv_cell(v) for v in (-3, 2.5, "good", "a=b", True, None)] == [-3, 2.5, "good", "a=b", "true", None]
 

@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from app.cli import main
-from app.export import LABEL_FIELDS, rows_to_csv, rows_to_jsonl
+from app.services.export import LABEL_FIELDS, rows_to_csv, rows_to_jsonl
 from pipeline.pretrain import PretrainConfig, pretrain, write_pretrained
 from pipeline.study import load_study
 from tests.pipeline.test_replay import export_rows

@@ -217,7 +217,7 @@ def test_missing_column_and_duplicate_label():
 
 
 def test_csv_and_jsonl_files_read_the_same(tmp_path):
-    from app.export import LABEL_FIELDS, rows_to_csv, rows_to_jsonl
+    from app.services.export import LABEL_FIELDS, rows_to_csv, rows_to_jsonl
 
     rows = export_rows("A", [la.told_good for la in ACTIONS])
     (tmp_path / "labels.csv").write_text(rows_to_csv(rows, LABEL_FIELDS))

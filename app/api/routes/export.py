@@ -8,7 +8,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, Response
 
 from app.api.deps import RunningStudyDep, SettingsDep, require_admin, templates
 from app.core.db import SessionDep
-from app.export import (
+from app.services.export import (
     DICTIONARY_FILES, LABEL_FIELDS, PLAYBACK_FAILURE_FIELDS, data_dictionary, export_label_rows, export_participant_rows,
     export_playback_failures, participant_fields, rows_to_csv, rows_to_jsonl,
 )

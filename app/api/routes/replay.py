@@ -61,7 +61,7 @@ def _run_job(app, out: Path, job: dict) -> None:
     """The background task: export from the server's database, replay, record the outcome."""
     settings = app.state.settings
     try:
-        from app.export import export_label_rows
+        from app.services.export import export_label_rows
 
         with app.state.sessionmaker() as db:
             rows = export_label_rows(db, include_debug=False, abandon_minutes=settings.ABANDON_MINUTES)

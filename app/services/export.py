@@ -403,7 +403,7 @@ def data_dictionary() -> dict[str, list[dict]]:
 def data_dictionary_markdown() -> str:
     """The data dictionary as the Markdown page docs/study/data-dictionary.md."""
     lines = ["# Data dictionary", "",
-             "Every column of the exports, in file order. Generated from `app/export.py` "
+             "Every column of the exports, in file order. Generated from `app/services/export.py` "
              "(`DATA_DICTIONARY`); the server serves the same table at `/admin/export/data-dictionary`. "
              "CSV files write booleans as `true`/`false` and missing values as empty cells; "
              "JSON Lines use JSON types and `null`.", ""]
