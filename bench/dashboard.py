@@ -16,8 +16,10 @@ server process (`clear-study serve`, placeholder videos) starts on it and:
    dashboard every ``--reload-every`` seconds (0: in a loop, never pausing). Label PUT
    p50/p99 of both.
 
-    .venv/bin/python bench/dashboard.py
-    .venv/bin/python bench/dashboard.py --sessions 10000 --concurrency 50 --repeats 5
+    .venv/bin/python -m bench.dashboard
+    .venv/bin/python -m bench.dashboard --sessions 10000 --concurrency 50 --repeats 5
+
+(from the repository's root, as a module: it uses bench/server.py's crowd)
 """
 
 from __future__ import annotations
@@ -29,23 +31,21 @@ import os
 import platform
 import random
 import sqlite3
-import sys
 import tempfile
 import threading
 import time
 from importlib.metadata import version
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the shared helpers in tests/ and bench/
 
-import httpx  # noqa: E402
-import numpy as np  # noqa: E402
+import httpx
+import numpy as np
 
-from app.core.db import session_factory, upgrade_to_head, make_engine  # noqa: E402
-from app.services.study import record_study  # noqa: E402
-from bench.server import measure_crowd, prepare  # noqa: E402
-from pipeline.study import load_study  # noqa: E402
-from tests.live_server import ONE_ADDRESS_CROWD, LiveServer  # noqa: E402
+from app.core.db import session_factory, upgrade_to_head, make_engine
+from app.services.study import record_study
+from bench.server import measure_crowd, prepare
+from pipeline.study import load_study
+from app.live_server import ONE_ADDRESS_CROWD, LiveServer
 
 ADMIN_TOKEN = "dashboard-bench-admin-token-0123"
 

@@ -3,7 +3,7 @@
 Each participant makes the requests the study page makes (GET /api/study, POST
 /api/sessions, PUT /api/labels/{clip}/{step} for all 15 actions (the paper's 12, a
 practice and two catch moves), POST /api/complete) on loopback, each over its own keep-alive HTTP/1.1 connection
-(tests/participants.py's asyncio ``KeepAliveClient``; ``--client httpx`` uses pooled
+(app/crowd_client.py's asyncio ``KeepAliveClient``; ``--client httpx`` uses pooled
 ``httpx.AsyncClient``s, which cost more CPU than the server), at most
 ``--concurrency`` at a time. The script prints labels/s, p50/p99 latency per
 request kind and the errors, then reads the database directly and checks that
@@ -33,13 +33,12 @@ from importlib.metadata import version
 from pathlib import Path
 from urllib.parse import urlsplit
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the shared helpers in tests/
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from tests.live_server import ONE_ADDRESS_CROWD, LiveServer  # noqa: E402
-from tests.participants import SessionRun, run_crowd, verify_acknowledged  # noqa: E402
-from tests.pg import ThrowawayPostgres  # noqa: E402
+from app.live_server import ONE_ADDRESS_CROWD, LiveServer
+from app.crowd_client import SessionRun, run_crowd, verify_acknowledged
+from app.throwaway_postgres import ThrowawayPostgres
 
 OPERATIONS = ("study", "session", "label", "complete")
 
@@ -54,7 +53,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=1, help="uvicorn worker processes of the started server")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated answers (default 0)")
     parser.add_argument("--client", choices=["keep-alive", "httpx"], default="keep-alive",
-                        help="HTTP client of the simulated participants: tests/participants.py's light "
+                        help="HTTP client of the simulated participants: app/crowd_client.py's light "
                              "KeepAliveClient (default) or httpx.AsyncClient (costs more CPU than the server)")
     parser.add_argument("--max-seconds", type=float, default=600.0, help="give up after this long (default 600)")
     parser.add_argument("--json", type=Path, help="also write the figures, config and versions to this file")

@@ -15,18 +15,15 @@ and the two computations the dashboard and the export run are timed:
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.quality import (  # noqa: E402
+from pipeline.quality import (
     ROLE_CODES, QualityTable, krippendorff_alpha, quality_flags, reliability_matrix,
 )
-from pipeline.study import load_study  # noqa: E402
+from pipeline.study import load_study
 
 
 def crowd_table(n: int, seed: int) -> QualityTable:

@@ -27,20 +27,17 @@ the same report.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.baselines import CROWD_KIT_FAILURES, CROWD_RESAMPLES, crowd_kit_answers, default_jobs, vote_table  # noqa: E402
-from pipeline.crowd import draw_crowd  # noqa: E402
-from pipeline.pretrain import PretrainConfig, load_classifiers, pretrain, write_pretrained  # noqa: E402
-from pipeline.replay import replay_decisions, replay_report, select_labels  # noqa: E402
-from pipeline.study import load_study  # noqa: E402
+from pipeline.baselines import CROWD_KIT_FAILURES, CROWD_RESAMPLES, crowd_kit_answers, default_jobs, vote_table
+from pipeline.crowd import draw_crowd
+from pipeline.pretrain import PretrainConfig, load_classifiers, pretrain, write_pretrained
+from pipeline.replay import replay_decisions, replay_report, select_labels
+from pipeline.study import load_study
 
 
 class Lap(tuple):

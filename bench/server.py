@@ -2,7 +2,7 @@
 and the cold render time of the study's four clips.
 
 One server process (`clear-study serve`, SQLite in a temp DATA_DIR, placeholder
-videos) on loopback; simulated participants (tests/participants.py, the requests
+videos) on loopback; simulated participants (app/crowd_client.py, the requests
 the page makes) each take a complete session, split over client processes.
 
 Two modes for each concurrency:
@@ -26,7 +26,7 @@ Besides labels/s and latency, each row gives the server's CPU time per request
 clients' CPU per request, and the 1-minute load average at the end of the run: client
 and server share the machine's cores, so these say where the time went.
 
-The default client is tests/participants.py's KeepAliveClient (one HTTP/1.1 connection
+The default client is app/crowd_client.py's KeepAliveClient (one HTTP/1.1 connection
 per participant, the same requests as httpx); ``--client httpx`` uses httpx.AsyncClient.
 
     .venv/bin/python bench/server.py                    # 50 and 200, paced and closed loop, then the cold render
@@ -42,7 +42,6 @@ import json
 import os
 import platform
 import secrets
-import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -50,15 +49,14 @@ from contextlib import ExitStack
 from importlib.metadata import version
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the shared helpers in tests/
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from app.core.stalls import STALL_TRACE_ENV  # noqa: E402
-from pipeline.study import load_study  # noqa: E402
-from tests.live_server import ONE_ADDRESS_CROWD, LiveServer  # noqa: E402
-from tests.pg import ThrowawayPostgres  # noqa: E402
-from tests.participants import run_crowd  # noqa: E402
+from app.core.stalls import STALL_TRACE_ENV
+from pipeline.study import load_study
+from app.live_server import ONE_ADDRESS_CROWD, LiveServer
+from app.throwaway_postgres import ThrowawayPostgres
+from app.crowd_client import run_crowd
 
 #: a label slower than this (ms) misses the target; --trace explains each burst of them
 SLOW_MS = 50.0
@@ -87,7 +85,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="which modes to run (default both)")
     parser.add_argument("--database", choices=["sqlite", "postgres"], default="sqlite",
                         help="sqlite (a file in the temp DATA_DIR) or postgres (a throwaway durable cluster "
-                             "on loopback, tests/pg.py); default sqlite")
+                             "on loopback, app/throwaway_postgres.py); default sqlite")
     parser.add_argument("--workers", type=int, default=1,
                         help="server processes (clear-study serve --workers; above 1 needs --database postgres)")
     parser.add_argument("--trace", action="store_true",

@@ -19,20 +19,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
-import sys
 import tempfile
 import time
 from collections import Counter
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the shared helpers in tests/
 
-import httpx  # noqa: E402
+import httpx
 
-from app.core.config import Settings  # noqa: E402
-from app.study_media import write_placeholder_media  # noqa: E402
-from pipeline.study import load_study  # noqa: E402
-from tests.live_server import LiveServer  # noqa: E402
+from app.core.config import Settings
+from app.study_media import write_placeholder_media
+from pipeline.study import load_study
+from app.live_server import LiveServer
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

@@ -1,7 +1,7 @@
 """Teach-mode speed: the answer round trip at N concurrent teaching sessions, and memory per session.
 
 One server process (`clear-study serve`, SQLite in a temp DATA_DIR, the paper's teach study with
-placeholder clips and move atlas) on loopback. N simulated participants (tests/participants.py's
+placeholder clips and move atlas) on loopback. N simulated participants (app/crowd_client.py's
 KeepAliveClient: one HTTP/1.1 connection each, as a browser tab) each start a session, create
 their learner and answer every move of every taught episode (70 for the paper's teach study),
 pausing ``--think`` seconds (exponential, mean) between an acknowledged answer and the next one.
@@ -35,21 +35,19 @@ import argparse
 import asyncio
 import os
 import random
-import sys
 import tempfile
 import time
 import tracemalloc
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the shared helpers in tests/
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from app.rendering.atlas import write_placeholder_atlas  # noqa: E402
-from app.study_media import write_placeholder_media  # noqa: E402
-from pipeline.study import load_study  # noqa: E402
-from tests.live_server import LiveServer  # noqa: E402
-from tests.participants import KeepAliveClient  # noqa: E402
+from app.rendering.atlas import write_placeholder_atlas
+from app.study_media import write_placeholder_media
+from pipeline.study import load_study
+from app.live_server import LiveServer
+from app.crowd_client import KeepAliveClient, SessionRun, take_teach_session
 
 TEACH_TOML = Path(__file__).resolve().parents[1] / "pipeline" / "studies" / "paper-teach.toml"
 
@@ -61,41 +59,29 @@ def server_rss_kb(server: LiveServer) -> int:
     return 0
 
 
-async def teach_session(url: str, i: int, think: float, seed: int, latencies: list, times: list) -> None:
-    """One participant from session start to completion; answer latencies (s) and their end times appended."""
-    rng = random.Random(seed * 100_003 + i)
-    async with KeepAliveClient(url) as client:
-        r = await client.request("POST", "/api/sessions", json={"platform": "synthetic", "consent": True,
-                                                                "worker_id": f"BENCH{i}", "session_id": f"S{i}"})
-        headers = {"X-Session-Token": r.json()["token"]}
-        state = (await client.request("POST", "/api/teach/session", headers=headers)).json()
-        while not state["done"]:
-            await asyncio.sleep(rng.expovariate(1.0 / think) if think > 0 else 0)
-            move = state["current"]
-            body = {"episode": move["episode"], "step": move["step"], "answer": rng.choice(("good", "bad", "none")),
-                    "response_ms": 1500}
-            t0 = time.perf_counter()
-            r = await client.request("POST", "/api/teach/answer", json=body, headers=headers)
-            t1 = time.perf_counter()
-            if r.status_code != 200:
-                raise RuntimeError(f"answer {body} got {r.status_code}: {r.content[:200]!r}")
-            latencies.append(t1 - t0)
-            times.append(t1)
-            state = r.json()
-        r = await client.request("POST", "/api/teach/complete", headers=headers)
-        if r.status_code != 200:
-            raise RuntimeError(f"complete got {r.status_code}")
-
-
 async def crowd(url: str, n: int, think: float, seed: int) -> tuple[list, list, list]:
-    latencies, times, ends = [], [], []
+    """``n`` participants at once, each on its own connection from session start to completion.
 
-    async def one(i: int) -> None:
-        await teach_session(url, i, think, seed, latencies, times)
-        ends.append(time.perf_counter())
+    Returns the answer latencies (s), the wall-clock times (s) they ended, and the time each
+    session ended.
+    """
 
-    await asyncio.gather(*(one(i) for i in range(n)))
-    return latencies, times, ends
+    async def one(i: int) -> SessionRun:
+        rng = random.Random(seed * 100_003 + i)
+        async with KeepAliveClient(url) as client:
+            run = await take_teach_session(
+                client, f"BENCH{i}", session_id=f"S{i}", index=i,
+                think_s=(lambda: rng.expovariate(1.0 / think)) if think > 0 else None,
+                answer=lambda move: (rng.choice(("good", "bad", "none")), 1500))
+        run.finished_at = time.time()
+        if run.errors or not run.completed:
+            raise RuntimeError(f"participant {i}: {run.errors[:1] or 'did not complete'}")
+        return run
+
+    runs = await asyncio.gather(*(one(i) for i in range(n)))
+    latencies = [ms / 1000 for r in runs for ms in r.latencies_ms["answer"]]
+    times = [t for r in runs for t in r.label_acks_at]
+    return latencies, times, [r.finished_at for r in runs]
 
 
 def percentiles(values) -> str:

@@ -1,7 +1,7 @@
 """SQLite's -wal file while writes continue: its size every 100 ms over ``--seconds`` of writes.
 
 One server process (`clear-study serve`, SQLite in a temp DATA_DIR, placeholder videos);
-closed-loop participants (tests/participants.py, no pause) take complete sessions for
+closed-loop participants (app/crowd_client.py, no pause) take complete sessions for
 ``--seconds`` (default 60), so the server writes sessions and labels as fast as it can.
 A sampler reads the size of the ``-wal`` file every 100 ms from the first write on. The
 figures: the largest size seen, the median, how many times the file was cut back, its size
@@ -22,22 +22,20 @@ import asyncio
 import os
 import platform
 import sqlite3
-import sys
 import tempfile
 import threading
 import time
 from importlib.metadata import version
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the shared helpers in tests/
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from app.core.config import Settings  # noqa: E402
-from app.study_media import write_placeholder_media  # noqa: E402
-from pipeline.study import load_study  # noqa: E402
-from tests.live_server import ONE_ADDRESS_CROWD, LiveServer  # noqa: E402
-from tests.participants import run_crowd  # noqa: E402
+from app.core.config import Settings
+from app.study_media import write_placeholder_media
+from pipeline.study import load_study
+from app.live_server import ONE_ADDRESS_CROWD, LiveServer
+from app.crowd_client import run_crowd
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

@@ -1,7 +1,7 @@
 """Fixtures shared by the whole suite: a real PostgreSQL server and a database URL per backend.
 
 ``postgres_url`` (session) is the URL of a throwaway PostgreSQL server started from
-Debian's binaries (``tests/pg.py``), or ``CLEAR_STUDY_TEST_POSTGRES_URL`` when that is
+Debian's binaries (``app/throwaway_postgres.py``), or ``CLEAR_STUDY_TEST_POSTGRES_URL`` when that is
 set (``.ci/run`` may start its own). Missing binaries fail the tests that need them,
 with the package to install: the PostgreSQL tests are part of CI, not optional.
 
@@ -18,7 +18,7 @@ from collections.abc import Iterator
 import pytest
 import sqlalchemy as sa
 
-from tests.pg import PostgresUnavailable, ThrowawayPostgres
+from app.throwaway_postgres import PostgresUnavailable, ThrowawayPostgres
 
 POSTGRES_URL_ENV = "CLEAR_STUDY_TEST_POSTGRES_URL"
 

@@ -16,7 +16,6 @@ Its answers follow the same noise model (:mod:`pipeline.teach_crowd`).
 from __future__ import annotations
 
 import argparse
-import threading
 
 HELP = "Send synthetic participants (platform synthetic, documented noise model) through a running study server."
 
@@ -35,64 +34,48 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="label the study's clips (default) or teach a teach-mode study's learners live")
 
 
-class _Stop(Exception):
-    """Another participant failed; this one stops quietly."""
-
-
-def _call(client, stop: threading.Event, method: str, path: str, expected: tuple[int, ...], **kwargs) -> dict:
-    import httpx
-
-    if stop.is_set():
-        raise _Stop
-    try:
-        response = client.request(method, path, **kwargs)
-    except httpx.HTTPError as e:
-        raise ValueError(f"simulate-crowd: cannot reach the study server at {client.base_url}: {type(e).__name__}: {e}") from None
-    if response.status_code not in expected:
-        try:
-            detail = response.json().get("detail", "")
-        except ValueError:
-            detail = response.text[:200]
-        raise ValueError(f"simulate-crowd: {method} {path} answered {response.status_code}: {' '.join(str(detail).split())}")
-    try:
-        return response.json()
-    except ValueError:
-        raise ValueError(f"simulate-crowd: {method} {path} did not answer JSON") from None
-
-
-def _take_part_all(take_part, participants: int, concurrency: int, stop: threading.Event) -> None:
-    """Run ``take_part(i)`` for every participant, ``concurrency`` at a time; the first failure
-    stops the others and is raised."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    errors: list[BaseException] = []
-    with ThreadPoolExecutor(max_workers=concurrency) as pool:
-        for future in [pool.submit(take_part, i) for i in range(participants)]:
-            try:
-                future.result()
-            except _Stop:
-                pass
-            except BaseException as e:  # the first failure stops the others
-                stop.set()
-                errors.append(e)
-    if errors:
-        raise errors[0]
-
-
 def _check_study(info: dict, study) -> None:
     """The server must run the study whose ground truth the crowd uses."""
     if info.get("id") != study.id:
         raise ValueError(
             f"simulate-crowd: the server runs study {info.get('id')!r}, not {study.id!r} (pass --study with its file)"
         )
+    if study.mode == "teach":
+        return
     server_steps = {int(c["index"]): len(c.get("steps", [])) for c in info.get("clips", [])}
     ours = {clip: len(path.cells) - 1 for clip, path in enumerate(study.paths)}
     if server_steps != ours:
         raise ValueError(f"simulate-crowd: the server's clips {server_steps} differ from study {study.id!r}'s {ours}")
 
 
-def run(args: argparse.Namespace) -> int:
+def _crowd(args: argparse.Namespace, study, **kwargs) -> list:
+    """Check that the server runs ``study``, then run the crowd (app.crowd_client.run_crowd with
+    ``kwargs``); the first participant's failure is raised as one line."""
+    import asyncio
+
     import httpx
+
+    from app.crowd_client import get_study, run_crowd
+
+    url = args.url.rstrip("/")
+
+    async def crowd() -> list:
+        async with httpx.AsyncClient(base_url=url, timeout=args.timeout) as client:
+            _check_study(await get_study(client), study)
+        return await run_crowd(url, args.participants, concurrency=args.concurrency, seed=args.seed,
+                               timeout_s=args.timeout, worker_prefix=None, stop_on_error=True, **kwargs)
+
+    try:
+        runs = asyncio.run(crowd())
+    except ValueError as e:
+        raise ValueError(str(e) if str(e).startswith("simulate-crowd:") else f"simulate-crowd: {e}") from None
+    for run in sorted(runs, key=lambda r: r.index):
+        if run.errors:
+            raise ValueError(f"simulate-crowd: {run.errors[0]}")
+    return runs
+
+
+def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from app.core.config import load_settings
@@ -111,31 +94,21 @@ def run(args: argparse.Namespace) -> int:
     # practice and catch moves: the simulated crowd is attentive (it answers them as told)
     checks = {(la.clip, la.step): la.expected_label for la in study.shown_actions() if la.role != "main"}
     comprehension = study.checks.comprehension
-    stop = threading.Event()
+
+    def answers(i: int):
+        def answer(clip: int, step: int) -> tuple[str, int]:
+            if (clip, step) in checks:
+                return checks[(clip, step)], int(np.median(crowd.response_ms[i]))
+            j = index[(clip, step)]
+            return ("good" if crowd.good[i, j] else "bad"), int(crowd.response_ms[i, j])
+        return answer
+
+    runs = _crowd(args, study, answers=answers,
+                  comprehension=comprehension.correct if comprehension is not None else None)
     sent = np.zeros(crowd.good.shape, dtype=bool)
-
-    with httpx.Client(base_url=args.url.rstrip("/"), timeout=args.timeout) as client:
-        _check_study(_call(client, stop, "GET", "/api/study", (200,)), study)
-
-        def take_part(i: int) -> None:
-            session = _call(client, stop, "POST", "/api/sessions", (200, 201), json={"platform": "synthetic", "consent": True})
-            headers = {"X-Session-Token": session["token"]}
-            if comprehension is not None:
-                _call(client, stop, "POST", "/api/comprehension", (200,), json={"choice": comprehension.correct},
-                      headers=headers)
-            for clip in session["clip_order"]:
-                for step in range(len(study.paths[clip].cells) - 1):
-                    if (clip, step) in checks:
-                        body = {"label": checks[(clip, step)], "response_ms": int(np.median(crowd.response_ms[i]))}
-                        _call(client, stop, "PUT", f"/api/labels/{clip}/{step}", (200,), json=body, headers=headers)
-                        continue
-                    j = index[(clip, step)]
-                    body = {"label": "good" if crowd.good[i, j] else "bad", "response_ms": int(crowd.response_ms[i, j])}
-                    _call(client, stop, "PUT", f"/api/labels/{clip}/{step}", (200,), json=body, headers=headers)
-                    sent[i, j] = True
-            _call(client, stop, "POST", "/api/complete", (200,), headers=headers)
-
-        _take_part_all(take_part, args.participants, args.concurrency, stop)
+    for r in runs:
+        for key in r.acknowledged.keys() & index.keys():
+            sent[r.index, index[key]] = True
 
     agree = crowd.good == crowd.oracle_good[None, :]
     m = crowd.model
@@ -149,8 +122,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_teach(args: argparse.Namespace, study) -> int:
     """The teach mode's crowd: every participant teaches its own learner to the end."""
-    import httpx
-
     from pipeline.crowd import crowd_model
     from pipeline.teach import plan_for
     from pipeline.teach_crowd import TeachingParticipant
@@ -164,31 +135,18 @@ def _run_teach(args: argparse.Namespace, study) -> int:
     truth = true_feedback(task)
     crowd = [TeachingParticipant(model, task, study.objects_cell(study.told_goal), args.seed, i)
              for i in range(args.participants)]
-    stop = threading.Event()
     answered = [0] * args.participants
     agreeing = [0] * args.participants
 
-    with httpx.Client(base_url=args.url.rstrip("/"), timeout=args.timeout) as client:
-        info = _call(client, stop, "GET", "/api/study", (200,))
-        if info.get("id") != study.id:
-            raise ValueError(f"simulate-crowd: the server runs study {info.get('id')!r}, not {study.id!r} "
-                             "(pass --study with its file)")
+    def teach_answers(i: int):
+        def answer(move: dict) -> tuple[str, int]:
+            text, ms = crowd[i].answer(move["state"], move["action"])
+            answered[i] += 1
+            agreeing[i] += (text == "good") == (truth[task.state_index(tuple(move["state"])), move["action"]] == 1)
+            return text, ms
+        return answer
 
-        def take_part(i: int) -> None:
-            session = _call(client, stop, "POST", "/api/sessions", (200, 201),
-                            json={"platform": "synthetic", "consent": True})
-            headers = {"X-Session-Token": session["token"]}
-            state = _call(client, stop, "POST", "/api/teach/session", (200,), headers=headers)
-            while not state["done"]:
-                move = state["current"]
-                text, ms = crowd[i].answer(move["state"], move["action"])
-                body = {"episode": move["episode"], "step": move["step"], "answer": text, "response_ms": ms}
-                state = _call(client, stop, "POST", "/api/teach/answer", (200,), json=body, headers=headers)
-                answered[i] += 1
-                agreeing[i] += (text == "good") == (truth[task.state_index(tuple(move["state"])), move["action"]] == 1)
-            _call(client, stop, "POST", "/api/teach/complete", (200,), headers=headers)
-
-        _take_part_all(take_part, args.participants, args.concurrency, stop)
+    _crowd(args, study, teach_answers=teach_answers)
     total = sum(answered)
     print(
         f"simulate-crowd: {args.participants} participants taught their learners to the end, {total} answers sent "

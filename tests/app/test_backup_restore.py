@@ -19,7 +19,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from tests.app.utils.participants import admin_headers, label_all, mturk_ids, start_participant
-from tests.pg import find_postgres_bin
+from app.throwaway_postgres import find_postgres_bin
 
 EXPORTS = ("/admin/export/labels.csv", "/admin/export/participants.csv", "/admin/export/labels.jsonl")
 

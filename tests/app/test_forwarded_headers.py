@@ -10,7 +10,7 @@ import uvicorn
 
 from app.cli import main
 from app.core.config import load_settings
-from tests.pg import free_port
+from app.throwaway_postgres import free_port
 
 
 @pytest.mark.parametrize("value", ["127.0.0.1,::1", "172.30.0.10", "10.0.0.0/24, fd00::/8"])

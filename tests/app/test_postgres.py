@@ -27,9 +27,9 @@ from app.models import Label, LabelEvent, Participant, StudyMeta
 from app.services.labels import (LabelWrite, PostgresLabelWriter, RevisionLimit, SessionFinished, Unauthenticated,
                                  save_label)
 from pipeline.study import load_study
-from tests import pg
+from app import throwaway_postgres as pg
 from tests.app.utils.participants import ADMIN_TOKEN, start_participant
-from tests.participants import run_crowd
+from app.crowd_client import run_crowd
 
 TABLES = {"study_meta", "participants", "labels", "label_events"}
 

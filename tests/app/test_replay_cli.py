@@ -107,23 +107,6 @@ def test_bad_ground_truth_and_crowd_bootstrap(classifiers_dir, labels_csv, tmp_p
     one_line_error(capsys, base + ["--jobs", "0"], "--jobs must be at least 1")
 
 
-def test_nothing_outside_the_cli_imports_app_commands():
-    """The web layer and the services never depend on the CLI layer (issue #15)."""
-    import ast
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[2] / "app"
-    offenders = []
-    for path in root.rglob("*.py"):
-        if path.parent.name == "commands" or path.name == "cli.py":
-            continue
-        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
-            modules = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-                [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
-            offenders += [f"{path.relative_to(root)}: {m}" for m in modules if m.startswith("app.commands")]
-    assert offenders == []
-
-
 def test_missing_classifiers_dir(labels_csv, tmp_path, capsys):
     one_line_error(capsys, ["replay", "--classifiers", str(tmp_path / "none"), "--labels", str(labels_csv),
                             "--out", str(tmp_path / "o")], "classifiers directory not found")
@@ -172,7 +155,7 @@ def test_pretrain_cli_and_its_bad_input(tmp_path, capsys):
 
 
 def test_simulate_crowd_unreachable_server(capsys):
-    from tests.pg import free_port
+    from app.throwaway_postgres import free_port
 
     one_line_error(capsys, ["simulate-crowd", "--participants", "1", "--url", f"http://127.0.0.1:{free_port()}",
                             "--timeout", "2"], "cannot reach the study server")

@@ -20,7 +20,7 @@ import pytest
 import schemathesis
 
 from tests.app.utils.participants import ADMIN_TOKEN
-from tests.live_server import LiveServer
+from app.live_server import LiveServer
 
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
 #: test cases per operation and phase: the whole file runs in about a minute a backend

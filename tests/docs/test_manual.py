@@ -27,7 +27,7 @@ from app.core.config import Settings, load_settings
 from app.main import create_app
 from app.study_media import write_placeholder_media
 from pipeline.study import load_study
-from tests.pg import free_port
+from app.throwaway_postgres import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 CLEAR_STUDY = Path(sys.executable).with_name("clear-study")

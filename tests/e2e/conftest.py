@@ -7,7 +7,7 @@ import pytest
 from playwright.sync_api import sync_playwright
 
 from tests.e2e.test_browser_hit import CHROMIUM_ARGS, render_media
-from tests.live_server import LiveServer
+from app.live_server import LiveServer
 
 ADMIN_TOKEN = "e2e-admin-token-0123456789"
 

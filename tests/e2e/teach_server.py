@@ -10,7 +10,7 @@ from pathlib import Path
 from app.rendering.atlas import write_placeholder_atlas
 from app.study_media import write_placeholder_media
 from pipeline.study import load_study
-from tests.live_server import LiveServer
+from app.live_server import LiveServer
 
 TEACH_TOML = Path(__file__).resolve().parents[2] / "pipeline" / "studies" / "paper-teach.toml"
 

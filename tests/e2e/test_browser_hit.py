@@ -21,8 +21,8 @@ import pytest
 from playwright.sync_api import expect, sync_playwright
 
 from pipeline.study import load_study
-from tests.live_server import LiveServer
-from tests.pg import free_port
+from app.live_server import LiveServer
+from app.throwaway_postgres import free_port
 
 pytestmark = pytest.mark.browser
 

@@ -1,7 +1,7 @@
 """Kill -9 the real server in the middle of a load, restart it on the same database, lose nothing.
 And the real server's own log output never holds a token or a raw platform ID.
 
-Simulated participants (tests/participants.py) take sessions concurrently against
+Simulated participants (app/crowd_client.py) take sessions concurrently against
 ``clear-study serve`` in a subprocess (placeholder clips; SQLite in a temp DATA_DIR
 with one process, or a fresh PostgreSQL database with ``--workers 2``). Once a good
 share of the labels is in, the server's process group gets
@@ -22,8 +22,8 @@ import sqlalchemy as sa
 
 from app.study_media import write_placeholder_media
 from pipeline.study import load_study
-from tests.live_server import LiveServer
-from tests.participants import run_crowd, verify_acknowledged
+from app.live_server import LiveServer
+from app.crowd_client import run_crowd, verify_acknowledged
 
 PARTICIPANTS = 40
 CONCURRENCY = 20

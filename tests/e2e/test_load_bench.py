@@ -7,7 +7,7 @@ import json
 import pytest
 
 from bench import load
-from tests.live_server import ServerDidNotStart
+from app.live_server import ServerDidNotStart
 
 
 def test_default_run_verifies_every_label(tmp_path, capsys):

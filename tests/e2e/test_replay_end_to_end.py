@@ -21,7 +21,7 @@ from app.study_media import write_placeholder_media
 from pipeline.crowd import draw_crowd
 from pipeline.pretrain import PretrainConfig, pretrain, write_pretrained
 from pipeline.study import load_study
-from tests.live_server import CLEAR_STUDY, LiveServer
+from app.live_server import CLEAR_STUDY, LiveServer
 
 PARTICIPANTS = 6
 RUNS = 4

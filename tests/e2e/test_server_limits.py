@@ -21,8 +21,8 @@ import pytest
 
 from app.study_media import write_placeholder_media
 from pipeline.study import load_study
-from tests.live_server import CLEAR_STUDY, LiveServer
-from tests.pg import free_port
+from app.live_server import CLEAR_STUDY, LiveServer
+from app.throwaway_postgres import free_port
 
 ADMIN_TOKEN = "limits-admin-token-0123456789"
 

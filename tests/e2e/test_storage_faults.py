@@ -20,7 +20,7 @@ from app.core.faults import RETRY_AFTER_S, is_storage_fault
 from app.core.security import token_hash
 from pipeline.study import load_study
 from tests.e2e.test_server_limits import placeholder_data_dir, server_env
-from tests.live_server import LiveServer
+from app.live_server import LiveServer
 
 ACTIONS = [(a.clip, a.step) for a in load_study().labelled_actions()]
 

@@ -1,7 +1,7 @@
 """The production proxy configuration (app/caddy/proxy.caddy) in Debian's Caddy, with `tls internal`.
 
 Caddy terminates TLS on a free loopback port with a certificate from its own local CA
-and forwards to the real study server (``tests/live_server.py``), exactly as in
+and forwards to the real study server (``app/live_server.py``), exactly as in
 docker-compose.yml except for the site address and the issuer. A real Chromium
 participant completes a session over HTTPS; httpx checks the certificate chain against
 Caddy's root and that the app believes X-Forwarded-Proto from the proxy only.
@@ -23,8 +23,8 @@ from playwright.sync_api import expect, sync_playwright
 from app.study_media import write_placeholder_media
 from pipeline.study import load_study
 from tests.e2e.test_participant_view import answer_comprehension_by_keyboard
-from tests.live_server import LiveServer
-from tests.pg import free_port
+from app.live_server import LiveServer
+from app.throwaway_postgres import free_port
 
 pytestmark = pytest.mark.browser
 

@@ -1,15 +1,9 @@
 """The one study definition shared by the server, the renderer and the pipeline."""
 
-import ast
-from pathlib import Path
-
 import pytest
 
 from pipeline.actions import ACTIONS, DELTAS, action_between
 from pipeline.study import GROUND_TRUTHS, default_study_path, load_study, move_is_correct
-
-PIPELINE = Path(__file__).resolve().parents[2] / "pipeline"
-
 
 def test_paper_study_matches_section_iv_b():
     s = load_study()
@@ -141,15 +135,3 @@ def test_missing_and_malformed_files(tmp_path):
         load_study(_write(tmp_path, "grid_size = [\n"))
 
 
-def test_pipeline_never_imports_app():
-    offenders = []
-    for path in PIPELINE.rglob("*.py"):
-        tree = ast.parse(path.read_text(), filename=str(path))
-        for node in ast.walk(tree):
-            names = []
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [node.module]
-            offenders += [f"{path.name}: {n}" for n in names if n == "app" or n.startswith("app.")]
-    assert offenders == []

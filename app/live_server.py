@@ -18,7 +18,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.pg import free_port
+from app.throwaway_postgres import free_port
 
 CLEAR_STUDY = Path(sys.executable).with_name("clear-study")
 
@@ -54,7 +54,7 @@ class LiveServer:
         return [str(CLEAR_STUDY), "serve", "--host", "127.0.0.1", "--port", str(self.port), "--no-render",
                 "--workers", str(self.workers)]
 
-    def start(self, timeout_s: float = 60.0) -> "LiveServer":
+    def start(self, timeout_s: float = 60.0) -> LiveServer:
         with self.log_path.open("ab") as log:
             self.process = subprocess.Popen(self.command(), env=self.env, stdout=log, stderr=subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, start_new_session=True)
@@ -107,7 +107,7 @@ class LiveServer:
                 self.kill()
         self.process = None
 
-    def __enter__(self) -> "LiveServer":
+    def __enter__(self) -> LiveServer:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -1,17 +1,19 @@
-"""Simulated participants over HTTP, and the check that no acknowledged label was lost.
+"""The synthetic participant: an HTTP client of the study API, and the check that no acknowledged label was lost.
 
+One protocol, used by ``clear-study simulate-crowd``, the benches and the tests.
 ``take_session`` makes the requests the study page makes (contract B): GET
-/api/study, POST /api/sessions, PUT /api/labels/{clip}/{step} for every action in
-the participant's clip order, POST /api/complete. It records which labels the
-server acknowledged (2xx) and how long each request took. With ``retry_until``
-set it survives a server that dies and comes back: connection errors, timeouts
-and 5xx are retried with exponential backoff, and the session is resumed by
-posting the same platform identity again.
+/api/study, POST /api/sessions, POST /api/comprehension when asked to, PUT
+/api/labels/{clip}/{step} for every action in the participant's clip order, POST
+/api/complete. ``take_teach_session`` makes the teach page's: POST /api/sessions, POST
+/api/teach/session, POST /api/teach/answer for every move the learner shows, POST
+/api/teach/complete. Each records what the server acknowledged (2xx) and how long
+each request took. With ``retry_until`` set a labelling participant survives a server
+that dies and comes back: connection errors, timeouts and 5xx are retried with
+exponential backoff, and the session is resumed by posting the same platform
+identity again.
 
 ``verify_acknowledged`` reads the database directly and reports every
 acknowledged label that is missing or different, and every duplicated row.
-
-Used by ``bench/load.py`` and ``tests/e2e/test_crash_recovery.py``.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import json
 import random
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from urllib.parse import urlsplit
 
@@ -143,7 +146,7 @@ class KeepAliveClient:
             self._writer.close()
         self._reader = self._writer = None
 
-    async def __aenter__(self) -> "KeepAliveClient":
+    async def __aenter__(self) -> KeepAliveClient:
         return self
 
     async def __aexit__(self, *exc: object) -> None:
@@ -155,19 +158,31 @@ def _json_body(obj: object) -> bytes:
     return json.dumps(obj, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
+#: (clip, step) -> (label, response_ms): a participant's answer to one labelled action.
+LabelAnswer = Callable[[int, int], tuple[str, int]]
+#: the move the teach page shows (its JSON) -> (answer, response_ms).
+TeachAnswer = Callable[[dict], tuple[str, int]]
+
+
 @dataclass
 class SessionRun:
     """What one simulated participant did and saw.
 
-    ``acknowledged`` maps (clip, step) to the label the server confirmed last;
-    ``latencies_ms`` maps an operation name ("study", "session", "label",
-    "complete") to the durations of its successful requests in milliseconds;
-    ``label_acks_at`` holds the wall-clock time (time.time(), s) of each acknowledged
-    label PUT, in the order of ``latencies_ms["label"]``; ``started_at`` and
-    ``finished_at`` bound the session (wall clock, s).
+    ``index`` is the participant's place in its crowd (0 for a lone session);
+    ``acknowledged`` maps (clip, step), or (episode, step) in a teach session, to the
+    answer the server confirmed last; ``latencies_ms`` maps an operation name
+    ("study", "session", "comprehension", "label", "complete", "teach_session",
+    "answer", "teach_complete") to the durations of its successful requests in
+    milliseconds; ``label_acks_at`` holds the wall-clock time (time.time(), s) of
+    each acknowledged label PUT or teach answer, in the order of
+    ``latencies_ms["label"]`` (or ``["answer"]``); ``started_at`` and ``finished_at``
+    bound the session (wall clock, s). ``errors`` holds one line per failed request,
+    "METHOD /path answered STATUS: detail" or "METHOD /path: cannot reach the study
+    server: ...".
     """
 
     worker_id: str
+    index: int = 0
     participant: str | None = None
     token: str | None = None
     acknowledged: dict[tuple[int, int], str] = field(default_factory=dict)
@@ -180,8 +195,14 @@ class SessionRun:
     finished_at: float | None = None
 
 
-def session_body(worker_id: str, *, platform: str = "synthetic") -> dict:
-    """POST /api/sessions body for one simulated worker (MTurk-shaped IDs, consent given)."""
+def session_body(worker_id: str | None, *, platform: str = "synthetic") -> dict:
+    """POST /api/sessions body for one simulated worker (MTurk-shaped IDs, consent given).
+
+    ``worker_id`` None: an anonymous session (no platform ID), a new participant every
+    time, which cannot be resumed by identity.
+    """
+    if worker_id is None:
+        return {"platform": platform, "consent": True}
     return {
         "platform": platform,
         "worker_id": worker_id,
@@ -192,12 +213,33 @@ def session_body(worker_id: str, *, platform: str = "synthetic") -> dict:
     }
 
 
+def random_answers(seed: int, worker_id: str) -> LabelAnswer:
+    """Labels and response times drawn from a ``random.Random`` seeded by ``seed`` and ``worker_id``,
+    one draw per action in the order asked (so a resumed session answers as it would have)."""
+    rng = random.Random(f"{seed}:{worker_id}")
+
+    def answer(clip: int, step: int) -> tuple[str, int]:
+        return rng.choice(LABELS), rng.randint(300, 4000)
+
+    return answer
+
+
+def _detail(response: httpx.Response | Response) -> str:
+    """The ``detail`` of an error answer on one line, else the start of its body."""
+    try:
+        detail = response.json().get("detail", "")
+    except (ValueError, AttributeError):
+        detail = response.content[:200].decode("utf-8", "replace")
+    return " ".join(str(detail).split())
+
+
 async def _request(client: httpx.AsyncClient | KeepAliveClient, run: SessionRun, op: str, method: str, url: str,
                    *, retry_until: float | None, **kwargs) -> httpx.Response | Response | None:
     """One request; retried on connection loss and 5xx until ``retry_until`` (a monotonic time).
 
-    Returns the response (any status below 500), or None after a failure that is
-    not retried; raises ServerGone when the deadline passes.
+    Returns the response if it is a success; otherwise records the failure in
+    ``run.errors`` and returns None, or raises ServerGone when the deadline passes.
+    A 401 is returned as well when retrying: the caller resumes the session.
     """
     delay = 0.05
     while True:
@@ -205,15 +247,19 @@ async def _request(client: httpx.AsyncClient | KeepAliveClient, run: SessionRun,
         try:
             response = await client.request(method, url, **kwargs)
         except (httpx.TransportError, httpx.TimeoutException, ConnectionLost) as e:
-            failure = f"{op}: {type(e).__name__}"
+            failure = f"{method} {url}: cannot reach the study server: {type(e).__name__}: {e}"
         else:
-            if response.status_code not in RETRYABLE_STATUS:
-                if response.is_success:
-                    run.latencies_ms[op].append((time.perf_counter() - started) * 1000.0)
-                    if op == "label":
-                        run.label_acks_at.append(time.time())
+            if response.is_success:
+                run.latencies_ms[op].append((time.perf_counter() - started) * 1000.0)
+                if op in ("label", "answer"):
+                    run.label_acks_at.append(time.time())
                 return response
-            failure = f"{op}: HTTP {response.status_code}"
+            failure = f"{method} {url} answered {response.status_code}: {_detail(response)}"
+            if response.status_code not in RETRYABLE_STATUS:
+                if response.status_code == 401 and retry_until is not None:
+                    return response
+                run.errors.append(failure)
+                return None
         run.errors.append(failure)
         if retry_until is None:
             return None
@@ -223,48 +269,76 @@ async def _request(client: httpx.AsyncClient | KeepAliveClient, run: SessionRun,
         delay = min(delay * 2, 1.0)
 
 
-async def _start(client: httpx.AsyncClient | KeepAliveClient, run: SessionRun, platform: str,
+def _refused(run: SessionRun, request: str, response: httpx.Response | Response | None) -> bool:
+    """True unless ``response`` is a success; a 401 that _request handed back is recorded here."""
+    if response is not None and not response.is_success:
+        run.errors.append(f"{request} answered {response.status_code}: {_detail(response)}")
+    return response is None or not response.is_success
+
+
+async def get_study(client: httpx.AsyncClient | KeepAliveClient) -> dict:
+    """GET /api/study once; raises ValueError (one line) if it fails."""
+    run = SessionRun(worker_id="")
+    response = await _request(client, run, "study", "GET", "/api/study", retry_until=None)
+    if response is None:
+        raise ValueError(run.errors[-1])
+    try:
+        return response.json()
+    except ValueError:
+        raise ValueError("GET /api/study did not answer JSON") from None
+
+
+async def _start(client: httpx.AsyncClient | KeepAliveClient, run: SessionRun, body: dict,
                  retry_until: float | None) -> dict | None:
-    response = await _request(client, run, "session", "POST", "/api/sessions",
-                              json=session_body(run.worker_id, platform=platform), retry_until=retry_until)
-    if response is None or not response.is_success:
-        if response is not None:
-            run.errors.append(f"session: HTTP {response.status_code}")
+    response = await _request(client, run, "session", "POST", "/api/sessions", json=body, retry_until=retry_until)
+    if _refused(run, "POST /api/sessions", response):
         return None
-    body = response.json()
-    run.participant, run.token = body["participant"], body["token"]
-    return body
+    session = response.json()
+    run.participant, run.token = session["participant"], session["token"]
+    return session
 
 
-async def take_session(client: httpx.AsyncClient | KeepAliveClient, worker_id: str, *, seed: int, platform: str = "synthetic",
-                       retry_until: float | None = None, pause_s: float = 0.0) -> SessionRun:
+async def take_session(client: httpx.AsyncClient | KeepAliveClient, worker_id: str | None, *, seed: int,
+                       platform: str = "synthetic", retry_until: float | None = None, pause_s: float = 0.0,
+                       answer: LabelAnswer | None = None, comprehension: int | None = None,
+                       index: int = 0) -> SessionRun:
     """Run one participant from the study page to the completion code.
 
-    ``client`` (httpx.AsyncClient or KeepAliveClient) has the server's base URL. Labels are drawn from a
-    ``random.Random`` seeded by ``seed`` and ``worker_id``. Without
-    ``retry_until`` a failed request ends the session (counted in ``errors``).
-    ``pause_s`` is the mean time between one acknowledged label and the next request,
-    as a real participant watches the next segment (0: back to back). Each pause is
-    drawn uniformly from 0.5-1.5 x ``pause_s`` (from its own seeded generator, so the
-    labels are those of an unpaced run): real participants do not answer in lockstep,
-    and a crowd that did would offer its labels in bursts of the whole crowd at once.
+    ``client`` (httpx.AsyncClient or KeepAliveClient) has the server's base URL.
+    ``worker_id`` None starts an anonymous session (see session_body). ``answer`` gives
+    each label and response time (default ``random_answers(seed, worker_id)``); it is
+    asked for every action in order, also for those a resumed session already saved.
+    ``comprehension``: the choice to answer the comprehension check with, before
+    labelling (None: not answered). Without ``retry_until`` a failed request ends the
+    session (counted in ``errors``). ``pause_s`` is the mean time between one
+    acknowledged label and the next request, as a real participant watches the next
+    segment (0: back to back). Each pause is drawn uniformly from 0.5-1.5 x ``pause_s``
+    (from its own seeded generator, so the labels are those of an unpaced run): real
+    participants do not answer in lockstep, and a crowd that did would offer its
+    labels in bursts of the whole crowd at once.
     """
-    rng = random.Random(f"{seed}:{worker_id}")
+    answer = answer or random_answers(seed, str(worker_id))
     pauses = random.Random(f"{seed}:{worker_id}:pauses")
-    run = SessionRun(worker_id=worker_id)
+    run = SessionRun(worker_id=str(worker_id or ""), index=index)
     response = await _request(client, run, "study", "GET", "/api/study", retry_until=retry_until)
-    if response is None or not response.is_success:
+    if response is None:
         return run
     steps = {clip["index"]: [s["step"] for s in clip["steps"]] for clip in response.json()["clips"]}
-    session = await _start(client, run, platform, retry_until)
+    body = session_body(worker_id, platform=platform)
+    session = await _start(client, run, body, retry_until)
     if session is None:
         return run
+    if comprehension is not None:
+        response = await _request(client, run, "comprehension", "POST", "/api/comprehension",
+                                  json={"choice": comprehension}, headers={"X-Session-Token": run.token},
+                                  retry_until=retry_until)
+        if _refused(run, "POST /api/comprehension", response):
+            return run
     # A resumed session reports what is already saved; a fresh one reports nothing.
     done = {(lab["clip"], lab["step"]) for lab in session.get("labels", [])}
     for clip in session["clip_order"]:
         for step in steps[clip]:
-            label = rng.choice(LABELS)
-            response_ms = rng.randint(300, 4000)
+            label, response_ms = answer(clip, step)
             if (clip, step) in done:
                 continue
             for _resume in range(MAX_RESUMES + 1):
@@ -272,35 +346,83 @@ async def take_session(client: httpx.AsyncClient | KeepAliveClient, worker_id: s
                     client, run, "label", "PUT", f"/api/labels/{clip}/{step}",
                     json={"label": label, "response_ms": response_ms},
                     headers={"X-Session-Token": run.token}, retry_until=retry_until)
-                if response is None or response.status_code != 401 or retry_until is None:
+                if response is None or response.status_code != 401:
                     break
                 # A resume whose answer was lost in the crash rotated the token: resume again.
-                if await _start(client, run, platform, retry_until) is None:
+                if await _start(client, run, body, retry_until) is None:
                     return run
-            if response is None:
-                return run
-            if not response.is_success:
-                run.errors.append(f"label: HTTP {response.status_code}")
+            if _refused(run, f"PUT /api/labels/{clip}/{step}", response):
                 return run
             run.acknowledged[(clip, step)] = label
             if pause_s:
                 await asyncio.sleep(pause_s * pauses.uniform(0.5, 1.5))
     response = await _request(client, run, "complete", "POST", "/api/complete",
                               headers={"X-Session-Token": run.token}, retry_until=retry_until)
-    if response is not None and response.is_success:
+    if not _refused(run, "POST /api/complete", response):
         run.completed = True
         run.completion_code = response.json().get("completion_code")
-    elif response is not None:
-        run.errors.append(f"complete: HTTP {response.status_code}")
+    return run
+
+
+async def take_teach_session(client: httpx.AsyncClient | KeepAliveClient, worker_id: str | None, *,
+                             answer: TeachAnswer, platform: str = "synthetic",
+                             think_s: Callable[[], float] | None = None, index: int = 0,
+                             session_id: str | None = None) -> SessionRun:
+    """Run one participant of a teach-mode study from session start to the completion code.
+
+    ``answer`` answers each move the server's learner shows. ``think_s`` gives the pause
+    (s) before each answer (None: none). ``session_id`` is added to the session body.
+    The first failed request ends the session (counted in ``errors``).
+    """
+    run = SessionRun(worker_id=str(worker_id or ""), index=index)
+    body = session_body(worker_id, platform=platform)
+    if session_id is not None:
+        body["session_id"] = session_id
+    if await _start(client, run, body, None) is None:
+        return run
+    headers = {"X-Session-Token": str(run.token)}
+    response = await _request(client, run, "teach_session", "POST", "/api/teach/session", headers=headers,
+                              retry_until=None)
+    if response is None:
+        return run
+    state = response.json()
+    while not state["done"]:
+        if think_s is not None:
+            await asyncio.sleep(think_s())
+        move = state["current"]
+        text, response_ms = answer(move)
+        response = await _request(client, run, "answer", "POST", "/api/teach/answer", headers=headers,
+                                  json={"episode": move["episode"], "step": move["step"], "answer": text,
+                                        "response_ms": response_ms}, retry_until=None)
+        if response is None:
+            return run
+        run.acknowledged[(move["episode"], move["step"])] = text
+        state = response.json()
+    response = await _request(client, run, "teach_complete", "POST", "/api/teach/complete", headers=headers,
+                              retry_until=None)
+    if response is not None:
+        run.completed = True
+        run.completion_code = response.json().get("completion_code")
     return run
 
 
 async def run_crowd(base_url: str, n_participants: int, *, concurrency: int, seed: int,
                     platform: str = "synthetic", retry_until: float | None = None,
-                    timeout_s: float = 30.0, worker_prefix: str = "LOAD",
+                    timeout_s: float = 30.0, worker_prefix: str | None = "LOAD",
                     transport: httpx.AsyncBaseTransport | None = None, pause_s: float = 0.0,
-                    keep_alive_client: bool = False, arrival_s: float = 0.0) -> list[SessionRun]:
+                    keep_alive_client: bool = False, arrival_s: float = 0.0,
+                    answers: Callable[[int], LabelAnswer] | None = None,
+                    teach_answers: Callable[[int], TeachAnswer] | None = None,
+                    comprehension: int | None = None, stop_on_error: bool = False) -> list[SessionRun]:
     """``n_participants`` sessions, at most ``concurrency`` at a time.
+
+    Participant ``i`` has the worker ID ``f"{worker_prefix}{seed}X{i:06d}"``, or is
+    anonymous when ``worker_prefix`` is None. ``answers(i)`` gives participant ``i``'s
+    labels (default: random_answers); with ``teach_answers`` instead each participant
+    teaches its learner (take_teach_session) with ``teach_answers(i)``.
+    ``comprehension``: see take_session. ``stop_on_error``: once any participant has
+    failed, no further participant starts (those under way finish). Returns the runs
+    in the order they finished.
 
     ``transport`` (e.g. ``httpx.ASGITransport(app=app)``) replaces the network for an
     in-process app; ``base_url`` then only names it.
@@ -328,18 +450,24 @@ async def run_crowd(base_url: str, n_participants: int, *, concurrency: int, see
     async def participant_loop(client: httpx.AsyncClient | KeepAliveClient, slot: int) -> None:
         if arrival_s:
             await asyncio.sleep(random.Random(f"{seed}:slot{slot}").uniform(0.0, arrival_s))
-        while True:
+        while not (stop_on_error and any(r.errors for r in runs)):
             try:
                 i = queue.get_nowait()
             except asyncio.QueueEmpty:
                 return
-            worker_id = f"{worker_prefix}{seed}X{i:06d}"
+            worker_id = None if worker_prefix is None else f"{worker_prefix}{seed}X{i:06d}"
             started_at = time.time()
             try:
-                run = await take_session(client, worker_id, seed=seed, platform=platform,
-                                         retry_until=retry_until, pause_s=pause_s)
+                if teach_answers is not None:
+                    run = await take_teach_session(client, worker_id, answer=teach_answers(i), platform=platform,
+                                                   index=i)
+                else:
+                    run = await take_session(client, worker_id, seed=seed, platform=platform,
+                                             retry_until=retry_until, pause_s=pause_s, index=i,
+                                             answer=answers(i) if answers is not None else None,
+                                             comprehension=comprehension)
             except ServerGone as e:
-                run = SessionRun(worker_id=worker_id)
+                run = SessionRun(worker_id=str(worker_id or ""), index=i)
                 run.errors.append(str(e))
             run.started_at, run.finished_at = started_at, time.time()
             runs.append(run)
