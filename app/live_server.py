@@ -18,7 +18,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.pg import free_port
+from app.throwaway_postgres import free_port
 
 CLEAR_STUDY = Path(sys.executable).with_name("clear-study")
 
