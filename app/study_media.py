@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.study import StudyDefinition
+from pipeline.study import ObjectRole, StudyDefinition
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ def move_descriptions(study: StudyDefinition, clip: int) -> list[str]:
     """
     cells = study.paths[clip].cells
     told = study.told_goal
-    other = "goal" if told == "distractor" else "distractor"
+    other: ObjectRole = "goal" if told == "distractor" else "distractor"
     out = []
     for k, (a, b) in enumerate(zip(cells, cells[1:])):
         direction = _picture_direction(b[0] - a[0], b[1] - a[1], study.camera.azimuth_deg)

@@ -34,11 +34,15 @@ import functools
 import os
 import warnings
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.special import logsumexp
 
 from pipeline.stats import bootstrap_weights, joint_bootstrap_sums, nan_quantiles, ratio
+
+if TYPE_CHECKING:
+    from crowdkit.aggregation import MACE
 
 #: The methods compared, in the order tables show them.
 BASELINES: tuple[str, ...] = ("raw", "majority", "dawid_skene", "mace", "clear")
@@ -81,7 +85,8 @@ def _interval(samples: np.ndarray) -> list[float | None]:
     return [float(low), float(high)]
 
 
-def _none_if_nan(value: float) -> float | None:
+def _none_if_nan(value: float | np.ndarray) -> float | None:
+    """``value`` (a number or a 0-d array) as a float, None for NaN."""
     return None if value != value else float(value)
 
 
@@ -100,7 +105,8 @@ def majority_answers(votes: np.ndarray, weights: np.ndarray | None = None) -> np
     participant's draws per bootstrap resample (None: everyone once).
     """
     totals = votes.sum(axis=0) if weights is None else weights.T @ votes
-    return np.sign(totals).astype(np.int64)
+    answers: np.ndarray = np.sign(totals).astype(np.int64)
+    return answers
 
 
 def _answer_accuracy(answers: np.ndarray, oracle: np.ndarray) -> np.ndarray:
@@ -110,7 +116,7 @@ def _answer_accuracy(answers: np.ndarray, oracle: np.ndarray) -> np.ndarray:
     return ratio(correct.sum(axis=-1), answered.sum(axis=-1))
 
 
-def raw_baseline(votes: np.ndarray, oracle: np.ndarray, weights: np.ndarray) -> dict:
+def raw_baseline(votes: np.ndarray, oracle: np.ndarray, weights: np.ndarray) -> dict[str, Any]:
     """The raw labels' accuracy and its participant-bootstrap CI; ``weights`` ``(P, B)``."""
     labelled = (votes != 0).sum(axis=1)
     correct = ((votes != 0) & ((votes > 0) == oracle[None, :])).sum(axis=1)
@@ -122,7 +128,7 @@ def raw_baseline(votes: np.ndarray, oracle: np.ndarray, weights: np.ndarray) -> 
     }
 
 
-def majority_baseline(votes: np.ndarray, oracle: np.ndarray, weights: np.ndarray) -> dict:
+def majority_baseline(votes: np.ndarray, oracle: np.ndarray, weights: np.ndarray) -> dict[str, Any]:
     """Majority vote per labelled action, ties withheld; CI over ``weights`` ``(P, B)``."""
     answers = majority_answers(votes)
     labelled = (votes != 0).any(axis=0)
@@ -171,7 +177,7 @@ def mace_e_step(spamming: np.ndarray, thetas: np.ndarray, tasks: np.ndarray, wor
 
 
 @functools.cache
-def log_space_mace() -> type:
+def log_space_mace() -> type[MACE]:
     """crowd-kit's ``MACE`` class with its E-step replaced by :func:`mace_e_step`.
 
     Built on first use because importing crowd-kit takes a second or more. crowd-kit
@@ -197,7 +203,9 @@ def log_space_mace() -> type:
     from crowdkit.aggregation import MACE
 
     class LogSpaceMACE(MACE):
-        def _e_step(self, annotation, task_names, worker_names, label_names, tasks, workers, labels):
+        def _e_step(self, annotation: pd.DataFrame, task_names: pd.Index, worker_names: pd.Index, label_names: pd.Index,
+                    tasks: np.ndarray, workers: np.ndarray, labels: np.ndarray
+                    ) -> tuple[float, pd.DataFrame, pd.DataFrame, pd.DataFrame]:
             log_likelihood, posterior, strategy, knowing = mace_e_step(
                 self.spamming_, self.thetas_, np.asarray(tasks), np.asarray(workers), np.asarray(labels),
                 len(task_names))
@@ -229,6 +237,7 @@ def crowd_kit_answers(method: str, votes: np.ndarray, tasks: Sequence[str], work
     })
     if table.empty:
         return np.zeros(votes.shape[1], dtype=np.int64)
+    model: DawidSkene | MACE
     if method == "dawid_skene":
         model = DawidSkene(n_iter=100)
     else:
@@ -255,7 +264,7 @@ def _resample_accuracy(method: str, votes: np.ndarray, oracle: np.ndarray, tasks
 
 
 def crowd_kit_baseline(method: str, votes: np.ndarray, oracle: np.ndarray, tasks: Sequence[str],
-                       workers: Sequence[str], seed: int, n_resamples: int, jobs: int = 1) -> dict:
+                       workers: Sequence[str], seed: int, n_resamples: int, jobs: int = 1) -> dict[str, Any]:
     """A crowd-kit method's accuracy over labelled actions and its participant-bootstrap CI.
 
     Each resample draws participants with replacement and refits; a participant drawn
@@ -276,7 +285,7 @@ def crowd_kit_baseline(method: str, votes: np.ndarray, oracle: np.ndarray, tasks
     _, pattern = np.unique(votes, axis=0, return_inverse=True)
     pattern = pattern.reshape(-1)
     keys = [tuple(sorted(pattern[drawn].tolist())) for drawn in draws]
-    first = {}  # each distinct multiset -> the first resample that drew it (its representative)
+    first: dict[tuple[int, ...], int] = {}  # each distinct multiset -> the first resample that drew it (its representative)
     for b, key in enumerate(keys):
         first.setdefault(key, b)
     fits = _parallel_map(
@@ -292,16 +301,18 @@ def crowd_kit_baseline(method: str, votes: np.ndarray, oracle: np.ndarray, tasks
     }
 
 
-def _parallel_map(arguments: list[tuple], jobs: int) -> list[float]:
+def _parallel_map(arguments: list[tuple[Any, ...]], jobs: int) -> list[float]:
     """:func:`_resample_accuracy` of each argument tuple, in order, in ``jobs`` worker processes."""
     if jobs <= 1 or len(arguments) <= 1:
         return [_resample_accuracy(*a) for a in arguments]
     from joblib import Parallel, delayed
 
-    return Parallel(n_jobs=min(jobs, len(arguments)), backend="loky")(delayed(_resample_accuracy)(*a) for a in arguments)
+    accuracies: list[float] = Parallel(n_jobs=min(jobs, len(arguments)), backend="loky")(
+        delayed(_resample_accuracy)(*a) for a in arguments)
+    return accuracies
 
 
-def clear_baseline(passed: np.ndarray, correct: np.ndarray, seed: int, n_resamples: int) -> dict:
+def clear_baseline(passed: np.ndarray, correct: np.ndarray, seed: int, n_resamples: int) -> dict[str, Any]:
     """CLEAR's accuracy of kept or inverted feedback; ``passed``, ``correct`` ``(P, R)`` instance counts."""
     pooled = joint_bootstrap_sums(np.stack([correct, passed], axis=2), seed, n_resamples)
     return {
@@ -314,7 +325,7 @@ def clear_baseline(passed: np.ndarray, correct: np.ndarray, seed: int, n_resampl
 
 def baselines(votes: np.ndarray, oracle: np.ndarray, tasks: Sequence[str], workers: Sequence[str],
               clear_passed: np.ndarray, clear_correct: np.ndarray, seed: int, n_resamples: int,
-              crowd_resamples: int = CROWD_RESAMPLES, jobs: int = 1) -> dict:
+              crowd_resamples: int = CROWD_RESAMPLES, jobs: int = 1) -> dict[str, Any]:
     """replay.json's ``baselines``: every method of :data:`BASELINES` with its accuracy and 95% CI.
 
     ``votes`` ``(P, A)`` from :func:`vote_table`; ``oracle`` ``(A,)`` bool, the ground
@@ -357,7 +368,7 @@ def label_kind(delta: np.ndarray, oracle_good: np.ndarray) -> np.ndarray:
 
 
 def corrections(keep: np.ndarray, invert: np.ndarray, discard: np.ndarray, add: np.ndarray,
-                labels: np.ndarray, seed: int, n_resamples: int) -> dict:
+                labels: np.ndarray, seed: int, n_resamples: int) -> dict[str, Any]:
     """replay.json's ``corrections``: what CLEAR did to the right and to the wrong labels.
 
     ``keep``, ``invert``, ``discard``, ``add`` are instance counts ``(P, 3, R)`` per
@@ -376,7 +387,7 @@ def corrections(keep: np.ndarray, invert: np.ndarray, discard: np.ndarray, add: 
     numerators = [fields[name][:, k] for k, _, name in shares]
     denominators = [total[:, k] for k, _, _ in shares]
     pooled = joint_bootstrap_sums(np.stack(numerators + denominators + [net], axis=2), seed, n_resamples)
-    out: dict = {}
+    out: dict[str, Any] = {}
     for k, kind in enumerate(LABEL_KINDS):
         out[f"{kind}_labels"] = {"labels": int(labels[k]), "instances": int(total[:, k].sum())}
     for i, (k, kind, name) in enumerate(shares):

@@ -25,6 +25,8 @@ from pipeline.actions import ACTIONS, action_between
 from pipeline.teach import TeachSettings
 
 Cell = tuple[int, int]
+#: the two cubes' roles in a study
+ObjectRole = Literal["goal", "distractor"]
 
 
 class _Frozen(BaseModel):
@@ -236,10 +238,10 @@ class StudyDefinition(_Frozen):
     goal: Cell
     distractor: Cell
     steps_per_episode: int = Field(ge=1, description="episode length of the pretraining task")
-    told_goal: Literal["distractor", "goal"] = "distractor"
+    told_goal: ObjectRole = "distractor"
     target_participants: int | None = Field(default=None, ge=1, description="participants to recruit (dashboard)")
     allow_not_sure: bool = False
-    objects: dict[Literal["goal", "distractor"], StudyObject]
+    objects: dict[ObjectRole, StudyObject]
     paths: tuple[StudyPath, ...] = Field(min_length=1)
     texts: StudyTexts
     consent: StudyConsent
@@ -348,7 +350,7 @@ class StudyDefinition(_Frozen):
                 )
         return out
 
-    def objects_cell(self, which: Literal["goal", "distractor"]) -> Cell:
+    def objects_cell(self, which: ObjectRole) -> Cell:
         return self.goal if which == "goal" else self.distractor
 
     def digest(self) -> str:

@@ -252,6 +252,7 @@ def _render_cell(cell) -> tuple[int, int]:
             for frame in move:
                 encoder.add(frame)
             ends.append((target, move[-1]))
+    assert still is not None, f"cell {cell} has no moves"  # every cell has at least one outcome
     write_poster(still, partial / f"{stem}.jpg")
     for kind, path in files.items():
         os.replace(path, partial / f"{stem}.{kind}")

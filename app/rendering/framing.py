@@ -96,10 +96,8 @@ def polygon_area(points: np.ndarray) -> float:
 def inside_convex(points: np.ndarray, width: int, height: int) -> np.ndarray:
     """Mask (height, width) of the pixel centres inside the convex polygon ``points`` (n, 2)."""
     v, u = np.mgrid[0:height, 0:width] + 0.5
-    sides = []
-    for (x0, y0), (x1, y1) in zip(points, np.roll(points, -1, axis=0)):
-        sides.append((x1 - x0) * (v - y0) - (y1 - y0) * (u - x0))
-    sides = np.stack(sides)
+    sides = np.stack([(x1 - x0) * (v - y0) - (y1 - y0) * (u - x0)
+                      for (x0, y0), (x1, y1) in zip(points, np.roll(points, -1, axis=0))])
     return np.all(sides >= 0, axis=0) | np.all(sides <= 0, axis=0)
 
 
@@ -176,7 +174,8 @@ class FrameReader:
             inset_seg = scene.inset.segmentation()
             inset_geoms = np.where(inset_seg[..., 1] == self._geom, inset_seg[..., 0], -1)
             inset_parts = {part: int(np.isin(inset_geoms, g).sum()) for part, g in self._inset_parts.items()}
-            inset_gripper_px = tuple(float(c) for c in scene.inset.project(grip)[0])
+            inset_u, inset_v = scene.inset.project(grip)[0]
+            inset_gripper_px = (float(inset_u), float(inset_v))
         return FrameReading(
             grid_fraction=self._grid_fraction,
             grid_hidden_fraction=float(robot[self._grid_mask].mean()),

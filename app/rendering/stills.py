@@ -23,14 +23,14 @@ import numpy as np
 
 from app.rendering import scene as sc
 from pipeline.actions import DELTAS
-from pipeline.study import Cell, StudyDefinition, move_is_correct
+from pipeline.study import Cell, ObjectRole, StudyDefinition, move_is_correct
 
 #: Text and line colours: white with a black outline reads on the grid and on the robot.
 INK = (255, 255, 255)
 OUTLINE = (0, 0, 0)
-def told_and_other(study: StudyDefinition) -> tuple[str, str]:
+def told_and_other(study: StudyDefinition) -> tuple[ObjectRole, ObjectRole]:
     """The roles ("goal" / "distractor") of the object participants judge by, and of the other one."""
-    other = "goal" if study.told_goal == "distractor" else "distractor"
+    other: ObjectRole = "goal" if study.told_goal == "distractor" else "distractor"
     return study.told_goal, other
 
 

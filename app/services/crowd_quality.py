@@ -111,8 +111,8 @@ class CrowdQuality:
             column_of = np.full(max(self._column)[0] * _KEY + _KEY, -1, dtype=np.int64)
             for (clip, step), j in self._column.items():
                 column_of[clip * _KEY + step] = j
-            r, j = row_of[rows[:, 0]], column_of[rows[:, 1]]
-            self.labels_[r, j], self.response_ms_[r, j], self.revision_[r, j] = rows[:, 2], rows[:, 3], rows[:, 4]
+            r, c = row_of[rows[:, 0]], column_of[rows[:, 1]]
+            self.labels_[r, c], self.response_ms_[r, c], self.revision_[r, c] = rows[:, 2], rows[:, 3], rows[:, 4]
         self.loaded = True
         self.version += 1
 
@@ -363,6 +363,7 @@ def _worker_started() -> None:
     """In the worker: the lowest priority, and an exit as soon as the server is gone."""
     os.nice(19)
     parent = multiprocessing.parent_process()
+    assert parent is not None, "runs in the worker process only"
 
     def exit_with_the_server() -> None:
         multiprocessing.connection.wait([parent.sentinel])  # readable once the server's end is closed

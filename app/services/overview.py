@@ -97,6 +97,7 @@ def quality_page(ids: np.ndarray, report: QualityReport, *, flag: str | None = N
         raised |= report.flags[name]
     match = {None: np.ones(len(ids), dtype=bool), "any": raised, "excluded": report.excluded}.get(flag)
     if match is None:
+        assert flag is not None  # None is the table's own key
         match = report.flags[flag]
     rank = report.excluded.astype(np.int64) + raised  # 2 excluded, 1 flagged, 0 neither
     candidates = np.flatnonzero(match)
@@ -112,7 +113,7 @@ def quality_page(ids: np.ndarray, report: QualityReport, *, flag: str | None = N
 def status_lines(rs: RunningStudy, counts: Counter) -> tuple[list[dict], int, float | None, float | None]:
     """(STATUS_MEANINGS lines, participants started, completion rate %, share of the target %) from
     ``counts``: (status, 1 if screened out else 0) -> participants, "abandoned" counted apart."""
-    status = Counter()
+    status: Counter[str] = Counter()
     for (name, _), n in counts.items():
         status[name] += n
     screened = sum(n for (_, s), n in counts.items() if s)
