@@ -24,6 +24,7 @@ from datetime import datetime, timezone
 from sqlalchemy import func, select
 
 from app.models import Label, Participant, PlaybackFailure, StudyMeta
+from app.platforms import RAW_ID_COLUMNS, platform
 from app.services.participants import as_utc, effective_status, seconds_since
 from app.services.quality import rows_quality
 from pipeline.quality import FLAG_MEANINGS, FLAGS
@@ -45,11 +46,6 @@ PARTICIPANT_FIELDS = (
     *(f"flag_{name}" for name in FLAGS), "flags", "excluded", "exclusion_reasons",
 )
 PLAYBACK_FAILURE_FIELDS = ("participant", "platform", "study_digest", "clip", "path", "step", "reason", "created_at")
-RAW_ID_COLUMNS = {
-    "worker_id": "raw_worker_id", "assignment_id": "raw_assignment_id", "hit_id": "raw_hit_id",
-    "turk_submit_to": "raw_turk_submit_to", "prolific_pid": "raw_prolific_pid",
-    "study_id": "raw_prolific_study_id", "session_id": "raw_session_id", "pid": "raw_pid",
-}
 
 
 def export_label_rows(db, *, include_debug: bool = False, raw_ids: bool = False, abandon_minutes: int = 30,
@@ -150,7 +146,7 @@ def export_playback_failures(db, *, include_debug: bool = False, raw_ids: bool =
     for f, p in db.execute(select(PlaybackFailure, Participant).join(Participant, Participant.id == PlaybackFailure.participant_id)
                            .where(shown).order_by(PlaybackFailure.id)).all():
         action = actions[p.study_digest].get((f.clip, f.step))
-        person = {"pseudonym": p.pseudonym, "raw_ids": p.raw_ids or {}}
+        person = {"pseudonym": p.pseudonym, "platform": p.platform, "raw_ids": p.raw_ids or {}}
         out.append({"participant": _person(person, raw_ids), "platform": p.platform, "study_digest": p.study_digest,
                     "clip": f.clip, "path": action.path if action else "", "step": f.step, "reason": f.reason,
                     "created_at": _iso(f.created_at)})
@@ -299,10 +295,9 @@ def _studies_by_digest(db) -> dict[str, StudyDefinition]:
 
 
 def _person(p: dict, raw_ids: bool) -> str:
-    """The pseudonym, or with ``raw_ids`` the platform's own person ID when there is one."""
+    """The pseudonym, or with ``raw_ids`` the platform's own person ID (its person_field) when there is one."""
     if raw_ids:
-        raw = p["raw_ids"]
-        return raw.get("worker_id") or raw.get("prolific_pid") or raw.get("pid") or p["pseudonym"]
+        return platform(p["platform"]).person(p["raw_ids"]) or p["pseudonym"]
     return p["pseudonym"]
 
 

@@ -72,10 +72,10 @@ window.StudySession = (() => {
 
   const sameIds = (a, b) => JSON.stringify(Object.entries(a).sort()) === JSON.stringify(Object.entries(b).sort());
 
-  // The session of one page: `config` is the page's study-config (platform, ids), `studyId` its study.
+  // The session of one page: `config` is the page's study-config (platform, ids, and the person
+  // and platform_title the server's platform record gives), `studyId` its study.
   function create(config, studyId) {
-    const person = config.ids.worker_id || config.ids.prolific_pid || config.ids.pid || "";
-    const store = tokenStore(`clear-study:${studyId}:${config.platform}:${person}`, config.ids);
+    const store = tokenStore(`clear-study:${studyId}:${config.platform}:${config.person}`, config.ids);
     const saved = store.read();
     const saveStatus = $("save-status");
     const session = {
@@ -187,12 +187,12 @@ window.StudySession = (() => {
         next.textContent = "Submitting your HIT to Mechanical Turk…";
         await markSubmitted();
         postToMturk(submit);
-      } else if (submit.kind === "prolific" || submit.kind === "connect") {
-        next.textContent = `Returning you to ${submit.kind === "prolific" ? "Prolific" : "CloudResearch Connect"}…`;
+      } else if (submit.redirect) {
+        next.textContent = `Returning you to ${config.platform_title}…`;
         await markSubmitted();
         window.location.assign(submit.redirect);
-      } else if (submit.kind === "code" && submit.platform === "connect") {
-        next.textContent = "Please enter this code on CloudResearch Connect to finish.";
+      } else if (submit.kind === "code") {
+        next.textContent = `Please enter this code on ${config.platform_title} to finish.`;
       } else {
         next.textContent = "Please enter this code where you found the study.";
         await markSubmitted(); // the code is shown: from now on the session is final

@@ -120,10 +120,9 @@
     // The participant reads the message first: the hand-off waits for the button (the code is
     // on the page too). Where the platform takes only a code, there is nothing to press.
     const submit = state.submit;
-    if (!["mturk", "prolific", "connect"].includes(submit.kind)) return session.handOff(submit, $("screened-out-next"));
-    const name = { mturk: "Mechanical Turk", prolific: "Prolific", connect: "CloudResearch Connect" }[submit.kind];
+    if (!submit.action && !submit.redirect) return session.handOff(submit, $("screened-out-next"));
     const button = $("screened-out-continue");
-    button.textContent = `Return to ${name}`;
+    button.textContent = `Return to ${config.platform_title}`;
     button.hidden = false;
     button.addEventListener("click", () => {
       button.disabled = true;

@@ -7,29 +7,33 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
+from app.platforms import PLATFORMS
+
 PlatformId = Field(default=None, min_length=1, max_length=256)
 DAY_MS = 24 * 60 * 60 * 1000
-#: the IDs each platform must give (checked by SessionCreate._check, stated in its JSON Schema)
-REQUIRED_IDS = {"mturk": ("worker_id", "assignment_id", "turk_submit_to"), "prolific": ("prolific_pid", "session_id"),
-                "connect": ("participant_id",)}
+#: the names of app.platforms' registry, as the type of SessionCreate.platform
+PlatformName = Literal[tuple(PLATFORMS)]  # type: ignore[valid-type]
 
 
 def _required_ids_schema(schema: dict) -> None:
-    """JSON Schema for REQUIRED_IDS: if platform is P, P's IDs are present and strings."""
+    """JSON Schema for each platform's required_ids: if platform is P, P's IDs are present and strings."""
     schema["allOf"] = [
-        {"if": {"properties": {"platform": {"const": platform}}, "required": ["platform"]},
-         "then": {"required": list(fields), "properties": {f: {"type": "string"} for f in fields}}}
-        for platform, fields in REQUIRED_IDS.items()
+        {"if": {"properties": {"platform": {"const": p.name}}, "required": ["platform"]},
+         "then": {"required": list(p.required_ids), "properties": {f: {"type": "string"} for f in p.required_ids}}}
+        for p in PLATFORMS.values() if p.required_ids
     ]
 
 
 class SessionCreate(BaseModel):
     """POST /api/sessions. Strict: the SQLite fast path validates raw JSON with this same model,
-    so no coercion ("yes" for true, "1" for 1) may be accepted by one path and not the other."""
+    so no coercion ("yes" for true, "1" for 1) may be accepted by one path and not the other.
+
+    The ID fields are app.platforms.ID_KEYS (tests/app/test_platforms.py holds them equal);
+    any platform's IDs may come with any platform, and only the platform's own count."""
 
     model_config = ConfigDict(extra="forbid", strict=True, json_schema_extra=_required_ids_schema)
 
-    platform: Literal["mturk", "prolific", "connect", "link", "debug", "synthetic"]
+    platform: PlatformName
     assignment_id: str | None = PlatformId
     hit_id: str | None = PlatformId
     worker_id: str | None = PlatformId
@@ -50,7 +54,7 @@ class SessionCreate(BaseModel):
     def _check(self) -> "SessionCreate":
         if self.consent is not True:
             raise ValueError("consent must be true to start a session")
-        missing = [f for f in REQUIRED_IDS.get(self.platform, ()) if not getattr(self, f)]
+        missing = [f for f in PLATFORMS[self.platform].required_ids if not getattr(self, f)]
         if missing:
             raise ValueError(f"platform {self.platform} needs {', '.join(missing)}")
         return self

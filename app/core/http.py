@@ -13,12 +13,10 @@ from urllib.parse import parse_qs, urlsplit
 from starlette.exceptions import HTTPException
 
 from app.core.security import check_submit_url, url_origin
+from app.platforms import FRAME_ANCESTORS
 
-#: Crowd platforms whose pages may frame the participant pages (MTurk's ExternalQuestion iframe).
-PARTICIPANT_FRAME_ANCESTORS = (
-    "'self' https://www.mturk.com https://workersandbox.mturk.com https://worker.mturk.com "
-    "https://*.mturk.com https://*.amazon.com https://app.prolific.com https://*.prolific.com"
-)
+#: who may frame the participant pages: the crowd platforms' frame_origins (MTurk's ExternalQuestion iframe)
+PARTICIPANT_FRAME_ANCESTORS = " ".join(FRAME_ANCESTORS)
 PARTICIPANT_PATHS = ("/study", "/static/", "/media/")
 NO_FRAMES = "'none'"
 #: one year; sent only on responses to requests that came over HTTPS (RFC 6797 section 7.2)

@@ -11,9 +11,11 @@ The keys, and why:
   second, 7,200 an hour): a crowd's participants come from many addresses, and the
   ones that share one (a university, a mobile carrier) arrive over minutes, not in one
   second (bench/session_limits.py measures both);
-- the platform ID (MTurk workerId, Prolific PID, a link's pid), strict (10 at once, then
-  one a minute): one person reloads a few times, never dozens, and nobody else needs to
-  start sessions under their ID, so it also slows anyone who tries IDs that are not theirs.
+- the platform ID (the platform's ``limit_key`` in app.platforms: MTurk workerId, Prolific
+  PID, Connect participantId, a link's pid), strict (10 at once, then one a minute): one
+  person reloads a few times, never dozens, and nobody else needs to start sessions under
+  their ID, so it also slows anyone who tries IDs that are not theirs. Only the platform's
+  own key counts: another platform's IDs added to a request neither change nor escape it.
 
 The buckets live in the server process (per worker with ``--workers N``: the limits
 then hold per worker). Full buckets are forgotten, so memory follows the keys that are
@@ -25,6 +27,9 @@ from __future__ import annotations
 import math
 import time
 from collections import OrderedDict
+from collections.abc import Mapping
+
+from app.platforms import platform
 
 
 class TokenBuckets:
@@ -91,10 +96,12 @@ class SessionStartLimits:
         return 0
 
 
-def platform_id_key(platform: str, ids: dict) -> tuple[str, str] | None:
-    """(platform, the person's ID) of a session request; None when it names nobody (debug, synthetic)."""
-    person = ids.get("worker_id") or ids.get("prolific_pid") or ids.get("pid")
-    return (platform, person) if person else None
+def platform_id_key(name: str, ids: Mapping[str, str]) -> tuple[str, str] | None:
+    """(platform, the ID its limit_key names) of a session request; None when it names nobody
+    (debug, a synthetic participant without a worker_id)."""
+    key = platform(name).limit_key
+    person = ids.get(key) if key else None
+    return (name, person) if person else None
 
 
 def client_address(scope) -> str:

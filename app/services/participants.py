@@ -17,22 +17,12 @@ from app.core.db import PerSQLiteFile, open_sqlite_connection, rollback, write_l
 from app.core.stalls import traced
 from app.core.security import check_submit_url, completion_code, new_session_token, pseudonym, token_hash
 from app.models import FINISHED, Label, Participant, PlaybackFailure, utcnow
+from app.platforms import ID_KEYS, platform as platform_record
 from app.services.labels import PostgresConnection, Unauthenticated, postgres_conninfo
 from app.services.quality import session_outcome
 from app.services.study import RunningStudy
 
 PREVIEW_ASSIGNMENT = "ASSIGNMENT_ID_NOT_AVAILABLE"
-RAW_ID_FIELDS = ("worker_id", "assignment_id", "hit_id", "turk_submit_to",
-                 "prolific_pid", "study_id", "session_id", "pid", "participant_id", "project_id")
-#: platform -> (field naming the person, field naming this assignment/session); debug has none.
-#: A plain link has no assignment the platform vouches for: its session resumes only by its token.
-PERSON_AND_ASSIGNMENT_FIELDS = {
-    "mturk": ("worker_id", "assignment_id"),
-    "prolific": ("prolific_pid", "session_id"),
-    "connect": ("participant_id", "assignment_id"),
-    "link": ("pid", None),
-    "synthetic": ("worker_id", "assignment_id"),
-}
 #: prebuilt: this lookup runs on every request of a participant
 SELECT_BY_TOKEN = text(
     "SELECT id, pseudonym, platform, status, clip_order FROM participants "
@@ -72,13 +62,14 @@ def identity_of(platform: str, ids: dict, one_session_per_worker: bool) -> tuple
     With one session per worker the identity is the person alone, so a second
     assignment finds the first session; otherwise each assignment is its own session.
     Participants without a platform ID get a random identity: they cannot resume
-    from another browser, and nothing links them to anyone.
+    from another browser, and nothing links them to anyone. Who the person is and what the
+    assignment is are the platform's ``person_field`` and ``assignment_field`` (app.platforms).
     """
-    person_field, assignment_field = PERSON_AND_ASSIGNMENT_FIELDS.get(platform, (None, None))
-    person = ids.get(person_field) if person_field else None
+    record = platform_record(platform)
+    person = record.person(ids)
     if not person:
         return f"{platform}:anonymous:{uuid.uuid4()}", None
-    assignment = ids.get(assignment_field)
+    assignment = ids.get(record.assignment_field) if record.assignment_field else None
     if one_session_per_worker or not assignment:
         return f"{platform}:{person}", assignment
     return f"{platform}:{person}:{assignment}", assignment
@@ -149,7 +140,12 @@ def session_request(rs: RunningStudy, platform: str, ids: dict, presented_token:
     token = new_session_token()
     presented = token_hash(presented_token) if presented_token and len(presented_token) <= 128 else None
     return SessionRequest(pseudonym(rs.pseudonym_secret, identity), platform, assignment,
-                          {k: ids[k] for k in RAW_ID_FIELDS if ids.get(k)}, token, token_hash(token), presented)
+                          raw_ids_of(ids), token, token_hash(token), presented)
+
+
+def raw_ids_of(ids: dict) -> dict:
+    """The non-empty platform IDs of a request (app.platforms.ID_KEYS), as a session stores them."""
+    return {k: ids[k] for k in ID_KEYS if ids.get(k)}
 
 
 def resumed_raw_ids(status: str, platform: str, stored: dict, stored_token_hash: str,
@@ -166,8 +162,9 @@ def resumed_raw_ids(status: str, platform: str, stored: dict, stored_token_hash:
       assignmentId, Prolific's SESSION_ID); the stored IDs stay as they are.
 
     A finished session never moves to another assignment ("already taken part").
+    A platform without an assignment field (a plain link) resumes only by the token.
     """
-    field = PERSON_AND_ASSIGNMENT_FIELDS.get(platform, (None, None))[1]
+    field = platform_record(platform).assignment_field
     stored_assignment = stored.get(field) if field else None
     given_assignment = request.raw_ids.get(field) if field else None
     same_assignment = stored_assignment is not None and given_assignment == stored_assignment
@@ -181,7 +178,7 @@ def resumed_raw_ids(status: str, platform: str, stored: dict, stored_token_hash:
         return {**stored, **request.raw_ids}
     if same_assignment:
         return None
-    raise SessionConflict(LINK_IN_USE if platform == "link" else STARTED_ELSEWHERE)
+    raise SessionConflict(STARTED_ELSEWHERE if field else LINK_IN_USE)
 
 
 ALREADY_TAKEN_PART = "you have already taken part in this study; thank you! Please return this HIT"
@@ -244,28 +241,19 @@ def check_all_labelled(rs: RunningStudy, n_labelled: int) -> None:
 
 
 def completion_code_of(rs: RunningStudy, platform: str, pseudonym_: str, outcome: str) -> str:
-    """Prolific's and Connect's study-wide code of the ``outcome``, or the participant's own (MTurk, links)."""
-    platforms = rs.study.platforms
-    if platform == "prolific":
-        return platforms.prolific.codes.of(outcome)
-    if platform == "connect":
-        return platforms.connect.codes.of(outcome)
+    """The study-wide code of the ``outcome`` where the platform's ``codes_section`` names one
+    (Prolific, Connect), else the participant's own (MTurk, links)."""
+    section = platform_record(platform).codes_section
+    if section is not None:
+        return getattr(rs.study.platforms, section).codes.of(outcome)
     return completion_code(rs.pseudonym_secret, pseudonym_)
 
 
 def submit_instructions(rs: RunningStudy, platform: str, raw: dict, code: str, outcome: str | None) -> dict:
-    """How the page hands the finished session to the platform: an MTurk form post, a redirect,
-    or a code the participant enters ("code")."""
-    if platform == "mturk":
-        base = raw.get("turk_submit_to", "").rstrip("/")
-        return {"kind": "mturk", "action": f"{base}/mturk/externalSubmit",
-                "fields": {"assignmentId": raw.get("assignment_id", ""), "completionCode": code}}
-    if platform == "prolific":
-        return {"kind": "prolific", "redirect": f"https://app.prolific.com/submissions/complete?cc={code}"}
-    if platform == "connect":
-        redirect = getattr(rs.study.platforms.connect.redirects, outcome or "completed")
-        return {"kind": "connect", "redirect": redirect} if redirect else {"kind": "code", "platform": "connect"}
-    return {"kind": "link"}
+    """How the page hands the finished session to the platform (its ``hand_off``): an MTurk form
+    post ("mturk"), a redirect ("prolific", "connect"), a code the participant enters on the
+    platform ("code") or one shown where they found the study ("link")."""
+    return platform_record(platform).hand_off(rs.study.platforms, raw, code, outcome)
 
 
 def mark_submitted(db: Session, who: CurrentParticipant) -> str:
@@ -720,7 +708,7 @@ def has_taken_part(db: Session, rs: RunningStudy, platform: str, ids: dict) -> b
         return False
     # The page carries no session token, so only the platform's full identity resumes here.
     request = SessionRequest(pseudonym="", platform=platform, assignment=assignment,
-                             raw_ids={k: ids[k] for k in RAW_ID_FIELDS if ids.get(k)}, token="", token_hash="")
+                             raw_ids=raw_ids_of(ids), token="", token_hash="")
     try:
         resumed_raw_ids(row.status, row.platform, row.raw_ids or {}, "", request)
     except SessionConflict:

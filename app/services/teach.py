@@ -134,10 +134,11 @@ class TeachRuntime:
         return len(self._live)
 
 
-def teach_page_config(rt: TeachRuntime, platform: str, ids: dict) -> dict:
-    """What the teach page's script needs before its first request."""
+def teach_page_config(rt: TeachRuntime, identity: dict) -> dict:
+    """What the teach page's script needs before its first request; ``identity`` is the
+    platform record's page_identity (platform, ids, person, platform_title)."""
     plan = rt.plan
-    return {"platform": platform, "ids": ids, "study_id": rt.rs.study.id, "taught_episodes": plan.taught,
+    return {**identity, "study_id": rt.rs.study.id, "taught_episodes": plan.taught,
             "steps_per_episode": plan.task.n_steps, "allow_no_answer": rt.settings.allow_no_answer}
 
 

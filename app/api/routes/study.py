@@ -2,19 +2,33 @@
 
 from __future__ import annotations
 
+import inspect
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
 from app.api.deps import RunningStudyDep, templates
 from app.core.db import SessionDep
+from app.platforms import ENTRY_PARAMS, entry_of_query
 from app.services.participants import PREVIEW_ASSIGNMENT, has_taken_part
 from app.services.teach import teach_page_config
 
 router = APIRouter(tags=["study"])
 
 Param = Annotated[str | None, Query(max_length=256)]
+
+
+def _entry_query(**query: str | None) -> dict[str, str | None]:
+    """The entry page's platform parameters (app.platforms.ENTRY_PARAMS), each at most 256 characters."""
+    return query
+
+
+# FastAPI reads the parameters from the signature: one optional query parameter per name the
+# platforms' records give, so they are validated and documented like hand-written ones
+_entry_query.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+    [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Param) for name in ENTRY_PARAMS])
+EntryQuery = Annotated[dict, Depends(_entry_query)]
 
 
 @router.get("/api/study")
@@ -34,52 +48,29 @@ def study_page(
     request: Request,
     rs: RunningStudyDep,
     db: SessionDep,
-    assignmentId: Param = None,  # noqa: N803 - MTurk's parameter names
-    hitId: Param = None,  # noqa: N803
-    workerId: Param = None,  # noqa: N803
-    turkSubmitTo: Param = None,  # noqa: N803
-    PROLIFIC_PID: Param = None,  # noqa: N803 - Prolific's parameter names
-    STUDY_ID: Param = None,  # noqa: N803
-    SESSION_ID: Param = None,  # noqa: N803
-    pid: Param = None,
-    link: Param = None,
-    participantId: Param = None,  # noqa: N803 - CloudResearch Connect's parameter names
-    projectId: Param = None,  # noqa: N803
+    query: EntryQuery,
 ):
     """The entry page: MTurk preview (writes nothing), or the study itself for any platform."""
     study = rs.study
-    if assignmentId == PREVIEW_ASSIGNMENT:
+    if query.get("assignmentId") == PREVIEW_ASSIGNMENT:
         rs.preview_views += 1
         return templates.TemplateResponse(
             request=request, name="preview.html",
             context={"study": study, "public": rs.public, "instructions": study.instructions_text()},
         )
-    if participantId:  # Connect sends assignmentId too, so it is recognised first
-        platform = "connect"
-    elif assignmentId:
-        platform = "mturk"
-    elif PROLIFIC_PID:
-        platform = "prolific"
-    elif pid or link:
-        platform = "link"
-    else:
-        platform = "debug"
-    ids = {"assignment_id": assignmentId, "hit_id": hitId, "worker_id": workerId, "turk_submit_to": turkSubmitTo,
-           "prolific_pid": PROLIFIC_PID, "study_id": STUDY_ID, "session_id": SESSION_ID, "pid": pid,
-           "participant_id": participantId, "project_id": projectId}
-    ids = {k: v for k, v in ids.items() if v}
-    if platform not in ("debug", "synthetic") and has_taken_part(db, rs, platform, ids):
+    record, ids = entry_of_query(query)
+    platform = record.name
+    if record.person(ids) and has_taken_part(db, rs, platform, ids):  # only a named person can have taken part
         return templates.TemplateResponse(request=request, name="already_taken_part.html",
-                                          context={"study": study, "platform": platform})
+                                          context={"study": study, "advice": record.already_taken_part})
     if study.mode == "teach":  # the teach mode's own page, same platform handling
         return templates.TemplateResponse(
             request=request, name="teach.html",
-            context={"study": study, "config": teach_page_config(request.app.state.teach_runtime, platform, ids),
+            context={"study": study, "config": teach_page_config(request.app.state.teach_runtime, record.page_identity(ids)),
                      "instructions": study.instructions_text(), "platform": platform},
         )
     config = {
-        "platform": platform,
-        "ids": ids,
+        **record.page_identity(ids),
         "study": rs.public,
         "n_actions": rs.n_actions,
     }

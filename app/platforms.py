@@ -1,0 +1,199 @@
+"""The crowd platforms a study takes participants from: one frozen record each, in one registry.
+
+Everything that differs between platforms is a field of its :class:`Platform`: the entry
+page's query parameters, the IDs a session start must carry, who the person is, which ID
+the per-ID start limit counts, the raw export columns, the completion code and the
+hand-off, the sites that may frame the pages and the "already taken part" advice. The
+routes, the request schema, the limits, the exports, the security headers, the templates
+and the page's config ask the record (``PLATFORMS[name]``) instead of testing the name.
+
+A new platform is one more record here (docs/developing.md, "Adding a crowd platform");
+tests/app/test_platforms.py walks every record through start, limit, complete and export.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+
+from pipeline.study import StudyPlatforms
+
+#: (study's platform settings, the session's raw IDs, its completion code, its outcome) -> the
+#: ``submit`` body of POST /api/complete, which static/study-session.js's handOff follows
+HandOff = Callable[[StudyPlatforms, Mapping[str, str], str, str | None], dict]
+
+
+@dataclass(frozen=True)
+class Platform:
+    """One crowd platform. ID keys are the snake_case names of SessionCreate's fields and of
+    ``Participant.raw_ids``; query parameters are what the platform appends to the study URL."""
+
+    #: the ``platform`` of POST /api/sessions and of the participants table (at most 16 characters)
+    name: str
+    #: how participants know the platform ("Prolific"), in the page's hand-off text
+    title: str
+    #: (query parameter, ID key) pairs the entry page reads, e.g. ("workerId", "worker_id")
+    query: tuple[tuple[str, str], ...] = ()
+    #: the entry page takes this platform when one of these parameters is non-empty ...
+    recognised_by: tuple[str, ...] = ()
+    #: ... checking the platforms in rising rank (None: never chosen from a URL)
+    entry_rank: int | None = None
+    #: the ID keys a session start must carry (SessionCreate refuses it without them)
+    required_ids: tuple[str, ...] = ()
+    #: the ID key naming the person (their pseudonym hashes it; None: every session is anonymous)
+    person_field: str | None = None
+    #: the ID key naming this assignment or submission, which the platform vouches for: the same
+    #: person *and* assignment resume a session without its token (None: only the token resumes)
+    assignment_field: str | None = None
+    #: the ID key the per-ID session start limit counts (None: only the per-client limit applies).
+    #: Only this platform's own key: another platform's IDs in the request change nothing.
+    limit_key: str | None = None
+    #: the ID key the platform issues fresh for each submission (Prolific's SESSION_ID, MTurk's
+    #: assignmentId), to key attempts by; recorded here, not used yet
+    submission_key: str | None = None
+    #: (ID key, column) pairs of the raw-ID exports (admin exports with raw_ids)
+    export_columns: tuple[tuple[str, str], ...] = ()
+    #: the study TOML's ``[platforms.<section>]`` whose ``codes`` give the study-wide completion
+    #: code per outcome; None: each participant gets a code of their own (HMAC of the pseudonym)
+    codes_section: str | None = None
+    #: how the finished session is handed to the platform (the ``submit`` body)
+    hand_off: HandOff = lambda _platforms, _raw, _code, _outcome: {"kind": "link"}
+    #: the sites allowed to frame the participant pages (CSP frame-ancestors sources)
+    frame_origins: tuple[str, ...] = ()
+    #: the "already taken part" page's advice on returning the place (None: close the page)
+    already_taken_part: str | None = None
+
+    def person(self, ids: Mapping[str, str]) -> str | None:
+        """The person's ID in ``ids``, or None for an anonymous session."""
+        return (ids.get(self.person_field) or None) if self.person_field else None
+
+    def page_identity(self, ids: Mapping[str, str]) -> dict:
+        """What the participant page is told about the person: its config's platform, ids, person and title."""
+        return {"platform": self.name, "ids": dict(ids), "person": self.person(ids) or "",
+                "platform_title": self.title}
+
+
+def _mturk_form(_platforms: StudyPlatforms, raw: Mapping[str, str], code: str, _outcome: str | None) -> dict:
+    """MTurk's ExternalQuestion: a form POST of assignmentId and the code to turkSubmitTo."""
+    base = raw.get("turk_submit_to", "").rstrip("/")
+    return {"kind": "mturk", "action": f"{base}/mturk/externalSubmit",
+            "fields": {"assignmentId": raw.get("assignment_id", ""), "completionCode": code}}
+
+
+def _prolific_redirect(_platforms: StudyPlatforms, _raw: Mapping[str, str], code: str, _outcome: str | None) -> dict:
+    return {"kind": "prolific", "redirect": f"https://app.prolific.com/submissions/complete?cc={code}"}
+
+
+def _connect_redirect_or_code(platforms: StudyPlatforms, _raw: Mapping[str, str], _code: str,
+                              outcome: str | None) -> dict:
+    """The study's Connect redirect for the outcome, or (none set) the code entered on Connect."""
+    redirect = getattr(platforms.connect.redirects, outcome or "completed")
+    return {"kind": "connect", "redirect": redirect} if redirect else {"kind": "code", "platform": "connect"}
+
+
+#: MTurk's worker pages and the Amazon sites that host ExternalQuestion frames
+MTURK_FRAME_ORIGINS = ("https://www.mturk.com", "https://workersandbox.mturk.com", "https://worker.mturk.com",
+                       "https://*.mturk.com", "https://*.amazon.com")
+MTURK_EXPORT = (("worker_id", "raw_worker_id"), ("assignment_id", "raw_assignment_id"), ("hit_id", "raw_hit_id"),
+                ("turk_submit_to", "raw_turk_submit_to"))
+
+#: the registry, in the order of the raw export columns (the exports' header, stable for researchers:
+#: Connect's came last)
+PLATFORMS: Mapping[str, Platform] = MappingProxyType({p.name: p for p in (
+    Platform(
+        name="mturk", title="Mechanical Turk",
+        query=(("assignmentId", "assignment_id"), ("hitId", "hit_id"), ("workerId", "worker_id"),
+               ("turkSubmitTo", "turk_submit_to")),
+        recognised_by=("assignmentId",), entry_rank=1,
+        required_ids=("worker_id", "assignment_id", "turk_submit_to"),
+        person_field="worker_id", assignment_field="assignment_id", limit_key="worker_id",
+        submission_key="assignment_id", export_columns=MTURK_EXPORT, hand_off=_mturk_form,
+        frame_origins=MTURK_FRAME_ORIGINS,
+        already_taken_part="Please return this HIT on Mechanical Turk using the “Return” button, so that another "
+                           "worker can take it. Returning it does not count against you.",
+    ),
+    Platform(
+        name="prolific", title="Prolific",
+        query=(("PROLIFIC_PID", "prolific_pid"), ("STUDY_ID", "study_id"), ("SESSION_ID", "session_id")),
+        recognised_by=("PROLIFIC_PID",), entry_rank=2,
+        required_ids=("prolific_pid", "session_id"),
+        person_field="prolific_pid", assignment_field="session_id", limit_key="prolific_pid",
+        submission_key="session_id",
+        export_columns=(("prolific_pid", "raw_prolific_pid"), ("study_id", "raw_prolific_study_id"),
+                        ("session_id", "raw_session_id")),
+        codes_section="prolific", hand_off=_prolific_redirect,
+        frame_origins=("https://app.prolific.com", "https://*.prolific.com"),
+        already_taken_part="Please return this study on Prolific: open the study in your Prolific submissions and "
+                           "choose “Return submission”. Returning it frees the place for someone else and does not "
+                           "count against you.",
+    ),
+    Platform(
+        # a panel's own link (?pid=...); ?link=... without a pid is a link of nobody in particular
+        name="link", title="the site where you found the study",
+        query=(("pid", "pid"),), recognised_by=("pid", "link"), entry_rank=3,
+        person_field="pid", limit_key="pid", export_columns=(("pid", "raw_pid"),),
+    ),
+    Platform(
+        name="connect", title="CloudResearch Connect",
+        # Connect's assignmentId is MTurk's key: the two never meet in one session
+        query=(("participantId", "participant_id"), ("assignmentId", "assignment_id"), ("projectId", "project_id")),
+        # Connect sends assignmentId too, so it is recognised before MTurk
+        recognised_by=("participantId",), entry_rank=0,
+        required_ids=("participant_id",),
+        person_field="participant_id", assignment_field="assignment_id", limit_key="participant_id",
+        submission_key="assignment_id",
+        export_columns=(("participant_id", "raw_participant_id"), ("assignment_id", "raw_assignment_id"),
+                        ("project_id", "raw_project_id")),
+        codes_section="connect", hand_off=_connect_redirect_or_code,
+        already_taken_part="Please return this project on CloudResearch Connect: go back to your Connect dashboard "
+                           "and choose “Return” for this project. Returning it frees the place for someone else and "
+                           "does not count against you.",
+    ),
+    Platform(
+        # simulate-crowd's participants (POST /api/sessions only, never from a URL)
+        name="synthetic", title="the synthetic crowd",
+        person_field="worker_id", assignment_field="assignment_id", limit_key="worker_id",
+        export_columns=(("worker_id", "raw_worker_id"), ("assignment_id", "raw_assignment_id")),
+    ),
+    Platform(
+        # the study URL without any platform's ID: test data, left out of exports by default
+        name="debug", title="the site where you found the study",
+    ),
+)})
+
+#: every ID key any platform knows (SessionCreate's ID fields; what a session stores in raw_ids)
+ID_KEYS: tuple[str, ...] = tuple(dict.fromkeys(
+    [key for p in PLATFORMS.values() for _param, key in p.query]
+    + [key for p in PLATFORMS.values() for key, _column in p.export_columns]))
+#: ID key -> raw export column, over all platforms, in registry order
+RAW_ID_COLUMNS: Mapping[str, str] = MappingProxyType(
+    dict(pair for p in PLATFORMS.values() for pair in p.export_columns))
+#: every query parameter the entry page reads, with its ID key
+QUERY_IDS: Mapping[str, str] = MappingProxyType(dict(pair for p in PLATFORMS.values() for pair in p.query))
+#: every query parameter the entry page reads (the IDs', and those that only choose a platform)
+ENTRY_PARAMS: tuple[str, ...] = tuple(dict.fromkeys([*QUERY_IDS, *(q for p in PLATFORMS.values() for q in p.recognised_by)]))
+#: the participant pages' CSP frame-ancestors sources: the page itself and every platform's origins
+FRAME_ANCESTORS: tuple[str, ...] = ("'self'", *dict.fromkeys(o for p in PLATFORMS.values() for o in p.frame_origins))
+
+
+def platform(name: str) -> Platform:
+    """The record of ``name``; KeyError names the platforms there are."""
+    try:
+        return PLATFORMS[name]
+    except KeyError:
+        raise KeyError(f"unknown platform {name!r}; one of {', '.join(PLATFORMS)}") from None
+
+
+def entry_of_query(query: Mapping[str, str | None]) -> tuple[Platform, dict[str, str]]:
+    """(the platform, the IDs) of an entry page's query parameters.
+
+    The platform is the lowest-ranked one recognised by a non-empty parameter, else debug.
+    The IDs are every known non-empty parameter, the other platforms' too, as the page
+    always sent them: a session stores what it was given, and only the platform's own
+    fields decide who it is and what the limit counts.
+    """
+    ranked = sorted((p for p in PLATFORMS.values() if p.entry_rank is not None), key=lambda p: p.entry_rank or 0)
+    chosen = next((p for p in ranked if any(query.get(q) for q in p.recognised_by)), PLATFORMS["debug"])
+    ids = {key: value for param, key in QUERY_IDS.items() if (value := query.get(param))}
+    return chosen, ids
