@@ -75,19 +75,20 @@ class Platform:
 
 
 def _mturk_form(_platforms: StudyPlatforms, raw: Mapping[str, str], code: str, _outcome: str | None) -> dict:
-    """MTurk's ExternalQuestion: a form POST of assignmentId and the code to turkSubmitTo."""
+    """A form POST of assignmentId and the code to turkSubmitTo's /mturk/externalSubmit (ExternalQuestion)."""
     base = raw.get("turk_submit_to", "").rstrip("/")
     return {"kind": "mturk", "action": f"{base}/mturk/externalSubmit",
             "fields": {"assignmentId": raw.get("assignment_id", ""), "completionCode": code}}
 
 
 def _prolific_redirect(_platforms: StudyPlatforms, _raw: Mapping[str, str], code: str, _outcome: str | None) -> dict:
+    """A redirect to https://app.prolific.com/submissions/complete?cc=CODE."""
     return {"kind": "prolific", "redirect": f"https://app.prolific.com/submissions/complete?cc={code}"}
 
 
 def _connect_redirect_or_code(platforms: StudyPlatforms, _raw: Mapping[str, str], _code: str,
                               outcome: str | None) -> dict:
-    """The study's Connect redirect for the outcome, or (none set) the code entered on Connect."""
+    """The study's Connect redirect for the outcome (`[platforms.connect.redirects]`), or the code entered on Connect."""
     redirect = getattr(platforms.connect.redirects, outcome or "completed")
     return {"kind": "connect", "redirect": redirect} if redirect else {"kind": "code", "platform": "connect"}
 
@@ -197,3 +198,25 @@ def entry_of_query(query: Mapping[str, str | None]) -> tuple[Platform, dict[str,
     chosen = next((p for p in ranked if any(query.get(q) for q in p.recognised_by)), PLATFORMS["debug"])
     ids = {key: value for param, key in QUERY_IDS.items() if (value := query.get(param))}
     return chosen, ids
+
+
+def registry_markdown() -> str:
+    """The registry as the Markdown table of docs/study/platforms.md (a test holds the page to it)."""
+
+    def code(values) -> str:
+        return ", ".join(f"`{v}`" for v in values) or "none"
+
+    lines = [("| platform | URL parameters | required IDs | person | assignment | per-ID limit counts | "
+              "raw export columns | completion code | hand-off | may frame the pages |"),
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for p in PLATFORMS.values():
+        chosen = f" (chosen by {code(p.recognised_by)})" if p.recognised_by else ""
+        hand_off = p.hand_off.__doc__ or "the code is shown"
+        lines.append(
+            f"| `{p.name}` ({p.title}) | {code(q for q, _k in p.query)}{chosen} | {code(p.required_ids)} | "
+            f"{code([p.person_field] if p.person_field else [])} | "
+            f"{code([p.assignment_field] if p.assignment_field else [])} | "
+            f"{code([p.limit_key] if p.limit_key else [])} | {code(c for _k, c in p.export_columns)} | "
+            + (f"per outcome, `[platforms.{p.codes_section}.codes]`" if p.codes_section else "the participant's own")
+            + f" | {hand_off.splitlines()[0].rstrip('.')} | {code(p.frame_origins)} |")
+    return "\n".join(lines) + "\n"

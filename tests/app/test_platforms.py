@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import re
 import typing
+from pathlib import Path
 from urllib.parse import urlencode
 
 import pytest
@@ -18,12 +19,7 @@ from app.core.security import completion_code
 from app.export import export_participant_rows, participant_fields
 from app.main import create_app
 from app.platforms import (
-    ENTRY_PARAMS,
-    FRAME_ANCESTORS,
-    ID_KEYS,
-    PLATFORMS,
-    RAW_ID_COLUMNS,
-    entry_of_query,
+    ENTRY_PARAMS, FRAME_ANCESTORS, ID_KEYS, PLATFORMS, RAW_ID_COLUMNS, entry_of_query, registry_markdown,
 )
 from app.services.limits import platform_id_key
 from pipeline.study import load_study
@@ -208,3 +204,9 @@ def test_participant_pages_may_be_framed_by_every_platforms_origins_only(client)
     assert ancestors == list(FRAME_ANCESTORS)
     assert {o for p in PLATFORMS.values() for o in p.frame_origins} | {"'self'"} == set(ancestors)
     assert "frame-ancestors 'none'" in client.get("/api/study").headers["content-security-policy"]
+
+
+def test_the_platforms_page_shows_the_registry_as_it_is():
+    page = (Path(__file__).resolve().parents[2] / "docs" / "study" / "platforms.md").read_text()
+    table = page.split("<!-- registry:start -->\n")[1].split("<!-- registry:end -->")[0]
+    assert table == registry_markdown(), "regenerate the table in docs/study/platforms.md"
