@@ -27,9 +27,9 @@ from app.models import Label, LabelEvent, Participant, StudyMeta
 from app.services.labels import (LabelWrite, PostgresLabelWriter, RevisionLimit, SessionFinished, Unauthenticated,
                                  save_label)
 from pipeline.study import load_study
-from tests import pg
+from app import throwaway_postgres as pg
 from tests.app.utils.participants import ADMIN_TOKEN, start_participant
-from tests.participants import run_crowd
+from app.crowd_client import run_crowd
 
 TABLES = {"study_meta", "participants", "labels", "label_events"}
 
@@ -128,7 +128,7 @@ def test_concurrent_different_puts_keep_the_revision_history_exact(engine, parti
     """
     labels = ["good", "bad"] * 4
     for clip in range(4):
-        race(engine, len(labels), lambda db, i: save_label(db, participant_id, clip, 0, labels[i], 500 + i))
+        race(engine, len(labels), lambda db, i, clip=clip: save_label(db, participant_id, clip, 0, labels[i], 500 + i))
     rows = {r.clip: r for r in rows_for(engine, participant_id, Label)}
     assert sorted(rows) == [0, 1, 2, 3]
     for clip, row in rows.items():

@@ -19,7 +19,7 @@ import csv
 import io
 import json
 from collections.abc import Mapping, Sequence
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 
 from sqlalchemy import func, select
 
@@ -63,7 +63,7 @@ def export_tables(db, *, include_debug: bool = False, raw_ids: bool = False, aba
                   now: datetime | None = None) -> tuple[list[dict], list[dict]]:
     """(participant rows, label rows) as export_participant_rows and export_label_rows give them,
     from one read of the tables (the dashboard needs both)."""
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     studies = _studies_by_digest(db)
     actions = {digest: _actions_of(study) for digest, study in studies.items()}
     participant_list = _participants(db, include_debug, abandon_minutes, now)
@@ -127,7 +127,7 @@ def export_participant_rows(db, *, include_debug: bool = False, raw_ids: bool = 
     if latest is None and ids is None:
         return export_tables(db, include_debug=include_debug, raw_ids=raw_ids, abandon_minutes=abandon_minutes,
                              now=now)[0]
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     participants = _participants(db, include_debug, abandon_minutes, now, latest=latest, ids=ids)
     if ids is not None:
         position = {i: k for k, i in enumerate(ids)}
@@ -398,7 +398,7 @@ def data_dictionary() -> dict[str, list[dict]]:
 def data_dictionary_markdown() -> str:
     """The data dictionary as the Markdown page docs/study/data-dictionary.md."""
     lines = ["# Data dictionary", "",
-             "Every column of the exports, in file order. Generated from `app/export.py` "
+             "Every column of the exports, in file order. Generated from `app/services/export.py` "
              "(`DATA_DICTIONARY`); the server serves the same table at `/admin/export/data-dictionary`. "
              "CSV files write booleans as `true`/`false` and missing values as empty cells; "
              "JSON Lines use JSON types and `null`.", ""]
