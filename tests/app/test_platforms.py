@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 
 from app.api.schemas import SessionCreate
 from app.core.security import completion_code
-from app.export import export_participant_rows, participant_fields
+from app.services.export import export_participant_rows, participant_fields
 from app.main import create_app
 from app.platforms import (
     ENTRY_PARAMS, FRAME_ANCESTORS, ID_KEYS, PLATFORMS, RAW_ID_COLUMNS, entry_of_query, registry_markdown,

@@ -66,7 +66,8 @@ def study_page(
     if study.mode == "teach":  # the teach mode's own page, same platform handling
         return templates.TemplateResponse(
             request=request, name="teach.html",
-            context={"study": study, "config": teach_page_config(request.app.state.teach_runtime, record.page_identity(ids)),
+            context={"study": study,
+                     "config": teach_page_config(request.app.state.teach_runtime, record.page_identity(ids)),
                      "instructions": study.instructions_text(), "platform": platform},
         )
     config = {
