@@ -136,3 +136,29 @@ def test_practice_comprehension_failed_once_catch_trials_and_completion(server, 
     (so_status, so_outcome, so_attempts), = rows(db_path, "SELECT status, outcome, comprehension_attempts FROM "
                                                           "participants WHERE raw_ids LIKE '%P-SO\"%'")
     assert (so_status, so_outcome, so_attempts) == ("submitted", "screened_out", 2)
+
+
+def test_a_connect_participant_screened_out_without_a_redirect_is_asked_to_enter_the_code(server, browser):
+    # the page takes Connect's name and its participant from the config the server fills from
+    # app/platforms.py: no button (there is nowhere to go), the code and where to enter it
+    base, db_path = server
+    study = load_study()
+    check = study.checks.comprehension
+    wrong = (check.correct + 1) % len(check.choices)
+    context = browser.new_context(viewport={"width": 1280, "height": 720})
+    page = context.new_page()
+    page.set_default_timeout(30_000)
+    page.goto(f"{base}/study?participantId=C-E2E&assignmentId=CA-E2E&projectId=PRJ-E2E")
+    page.locator("#consent-button").click()
+    page.locator("#start-button").click()
+    choose(page, wrong)
+    page.locator("#start-button").click()
+    choose(page, wrong)
+    expect(page.locator("#screened-out-code")).to_have_text(study.platforms.connect.codes.screened_out)
+    expect(page.locator("#screened-out-next")).to_have_text("Please enter this code on CloudResearch Connect to finish.")
+    expect(page.locator("#screened-out-continue")).to_be_hidden()
+    stored = page.evaluate("Object.keys(localStorage)")
+    assert stored == [f"clear-study:{study.id}:connect:C-E2E"]  # the token is kept under Connect's own person
+    context.close()
+    (platform, outcome), = rows(db_path, "SELECT platform, outcome FROM participants WHERE raw_ids LIKE '%C-E2E\"%'")
+    assert (platform, outcome) == ("connect", "screened_out")
