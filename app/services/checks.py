@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from sqlalchemy.orm import Session
 
 from app.core.db import write_transaction
@@ -14,7 +16,7 @@ from app.services.study import RunningStudy
 
 def comprehension_state(db: Session, rs: RunningStudy, who: CurrentParticipant) -> dict:
     """The ComprehensionOut body of the caller's session."""
-    return _state(rs, db.get(Participant, who.id))
+    return _state(rs, db.get_one(Participant, who.id))
 
 
 def answer_comprehension(db: Session, rs: RunningStudy, who: CurrentParticipant, choice: int) -> dict:
@@ -31,7 +33,7 @@ def answer_comprehension(db: Session, rs: RunningStudy, who: CurrentParticipant,
     if choice >= len(check.choices):
         raise SessionConflict(f"choice {choice} does not exist; there are {len(check.choices)} choices")
     with write_transaction(db):
-        p = db.get(Participant, who.id)
+        p = db.get_one(Participant, who.id)
         if p.comprehension_passed or p.outcome == "screened_out":
             return _state(rs, p)
         if p.status != "started":
@@ -51,12 +53,13 @@ def _state(rs: RunningStudy, p: Participant) -> dict:
     check = rs.study.checks.comprehension
     allowed = check.attempts if check else 0
     screened_out = p.outcome == "screened_out"
-    state = {
+    state: dict[str, Any] = {
         "required": check is not None, "passed": bool(p.comprehension_passed),
         "attempts": p.comprehension_attempts, "attempts_left": max(0, allowed - p.comprehension_attempts),
         "screened_out": screened_out,
     }
     if screened_out:
+        assert p.completion_code is not None  # set with the screened_out outcome, above
         state |= {"message": rs.study.texts.screened_out, "completion_code": p.completion_code,
                   "submit": submit_instructions(rs, p.platform, dict(p.raw_ids), p.completion_code, p.outcome)}
     return state

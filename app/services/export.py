@@ -186,7 +186,7 @@ def _check_columns(p: dict) -> dict:
 
 def _quality(studies: dict[str, StudyDefinition], participants: list[dict], labels: list) -> dict[int, dict]:
     """Participant id -> quality columns, each study definition's participants as one crowd."""
-    out = {}
+    out: dict[int, dict] = {}
     for digest, study in studies.items():
         group = [p for p in participants if p["study_digest"] == digest]
         if not group:
@@ -248,10 +248,10 @@ def _participants(db, include_debug: bool, abandon_minutes: int, now: datetime, 
         first_id = select(func.min(newest.c.id)).scalar_subquery()
         activity = activity.where(Label.participant_id >= first_id)
         query = query.where(Participant.id >= first_id).order_by(None).order_by(Participant.id.desc())
-    activity = activity.group_by(Label.participant_id).subquery()
+    per_participant = activity.group_by(Label.participant_id).subquery()
     query = (
-        query.add_columns(activity.c.n, activity.c.last)
-        .outerjoin(activity, activity.c.participant_id == Participant.id)
+        query.add_columns(per_participant.c.n, per_participant.c.last)
+        .outerjoin(per_participant, per_participant.c.participant_id == Participant.id)
     )
     out = []
     for p, n, last in db.execute(query).all():

@@ -49,7 +49,8 @@ class ProlificClient:
 
     def submissions(self, study_id: str) -> list[dict]:
         """Every submission of the study (all pages)."""
-        url, out = urljoin(self.base_url, f"studies/{study_id}/submissions/"), []
+        url: str | None = urljoin(self.base_url, f"studies/{study_id}/submissions/")
+        out: list[dict] = []
         while url:
             page = self._request("GET", url)
             out += page.get("results", [])

@@ -25,7 +25,7 @@ def session_outcome(rs: RunningStudy, labels: Sequence[Mapping], comprehension_a
 
 
 def rows_quality(study: StudyDefinition, participant_rows: Sequence[Mapping],
-                 label_rows: Sequence[Mapping]) -> tuple[QualityReport, dict[str, dict]]:
+                 label_rows: Sequence[Mapping]) -> tuple[QualityReport, dict[int, dict]]:
     """Flags of every participant of ``participant_rows`` (the crowd each is compared with),
     from their export rows; returns the report and participant -> export columns."""
     position = {row["participant"]: i for i, row in enumerate(participant_rows)}
