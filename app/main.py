@@ -33,9 +33,8 @@ from app.core.http import (BodyLimitMiddleware, DatabaseSlotsMiddleware, Securit
                            SingleValuedHeadersMiddleware)
 from app.core.security import resolve_pseudonym_secret
 from app.services.dashboard import DashboardFigures
-from app.services.labels import PostgresLabelWriter
 from app.services.limits import SessionStartLimits
-from app.services.participants import PostgresSessions
+from app.services.stores.base import stores_for
 from app.study_media import StudyMedia, find_rendered, load_media_set
 from app.services.study import RunningStudy, record_study
 from app.rendering.atlas import MoveAtlas, find_atlas
@@ -68,6 +67,8 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     upgrade_to_head(url)
     engine = make_engine(url, sqlite_synchronous=settings.SQLITE_SYNCHRONOUS)
     sessionmaker = session_factory(engine)
+    #: the participant hot paths' stores, chosen once for this database (the routes never ask which)
+    stores = stores_for(engine, sessionmaker)
     with sessionmaker() as db:
         record_study(db, study)
     one_session = (settings.ONE_SESSION_PER_WORKER if settings.ONE_SESSION_PER_WORKER is not None
@@ -86,10 +87,7 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     if is_sqlite_file(engine):
         app.state.wal_checkpointer = WalCheckpointer(engine, bound_bytes=settings.WAL_BOUND_MB * 2**20)
     app.state.sessionmaker = sessionmaker
-    #: PostgreSQL's label group commit, started by the lifespan on the serving event loop
-    app.state.postgres_label_writer = None
-    #: PostgreSQL's session start / progress / completion in plain SQL, likewise
-    app.state.postgres_sessions = None
+    app.state.stores = stores
     app.state.running_study = running
     app.state.session_limits = SessionStartLimits.from_settings(settings)
     app.state.dashboard = DashboardFigures(running)
@@ -145,7 +143,8 @@ def _limit_worker_threads(n_threads: int):
     With dozens of threads runnable, the one holding the SQLite writer lock waits
     for the GIL behind all the others and throughput collapsed (bench/server.py:
     ~130 labels/s at 50 concurrent participants with 40 threads). It also starts and
-    stops what lives on the serving event loop: PostgreSQL's label writer and session path, and the master watch.
+    stops what lives on the serving event loop: the master watch, and at shutdown the stores'
+    event-loop connections (PostgreSQL's; they reconnect if the app is served again).
     """
 
     @asynccontextmanager
@@ -153,8 +152,6 @@ def _limit_worker_threads(n_threads: int):
         anyio.to_thread.current_default_thread_limiter().total_tokens = n_threads
         freeze_startup_objects()
         stop_watch = watch_master()  # a worker of `serve --workers N` ends with its master
-        writer = app.state.postgres_label_writer = PostgresLabelWriter.for_engine(app.state.engine)
-        sessions = app.state.postgres_sessions = PostgresSessions.for_engine(app.state.engine)
         loop_watch = asyncio.create_task(stall_trace.watch_loop()) if stall_trace is not None else None
         try:
             yield
@@ -162,11 +159,7 @@ def _limit_worker_threads(n_threads: int):
             app.state.dashboard.close()  # its worker process ends with the server
             if loop_watch is not None:
                 loop_watch.cancel()
-            app.state.postgres_label_writer = app.state.postgres_sessions = None
-            if writer is not None:
-                await writer.close()
-            if sessions is not None:
-                await sessions.close()
+            await app.state.stores.close()
             if stop_watch is not None:
                 stop_watch.set()
 

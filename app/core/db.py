@@ -118,12 +118,13 @@ def rollback(connection: sqlite3.Connection) -> None:
 class PerSQLiteFile:
     """One object per SQLite-file engine (None for other databases), made on first use.
 
-    The object's ``close()`` runs when the engine is disposed or garbage-collected. Used
-    for the fast paths' own connections and threads (label writer, session SQL).
+    The object's ``close()`` (or ``close(obj)``, if given) runs when the engine is disposed or
+    garbage-collected. Used for the SQLite store's own connections and threads (app.services.stores.sqlite).
     """
 
-    def __init__(self, make) -> None:
+    def __init__(self, make, close=None) -> None:
         self._make = make
+        self._close = close
         self._objects: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._lock = threading.Lock()
 
@@ -136,13 +137,16 @@ class PerSQLiteFile:
             if obj is None:
                 obj = self._objects[engine] = self._make(engine)
                 event.listen(engine, "engine_disposed", self._dispose)
-                weakref.finalize(engine, obj.close)
+                weakref.finalize(engine, self._closer(obj))
         return obj
+
+    def _closer(self, obj):
+        return obj.close if self._close is None else lambda: self._close(obj)
 
     def _dispose(self, engine: Engine) -> None:
         obj = self._objects.pop(engine, None)
         if obj is not None:
-            obj.close()
+            self._closer(obj)()
 
 
 #: seconds between WAL checkpoints of a served SQLite file

@@ -9,14 +9,13 @@ An answer is acknowledged only after its row, and the rows of the episodes it fi
 are committed. If the commit fails, the in-memory learner (already advanced) is dropped,
 so the next request rebuilds it from what was committed.
 
-On a SQLite file the answer endpoint uses :class:`SQLiteTeachWriter`: the label writer's
-group commit (:class:`app.services.labels.SQLiteLabelWriter`) with the teach answer's
-statements, in plain sqlite3. On other databases :func:`answer` runs through the ORM.
+The answer is saved by the database's label store (app.services.stores): on a SQLite file by
+its group-commit writer (``SQLiteTeachWriter``, with the rules below: check_retry,
+outcome_rows, state_body), on PostgreSQL by :func:`answer` through the ORM.
 """
 
 from __future__ import annotations
 
-import json
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -25,11 +24,9 @@ import numpy as np
 from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
-from app.core.db import PerSQLiteFile, write_transaction
-from app.core.security import token_hash
+from app.core.db import write_transaction
 from app.models import Participant, TeachEpisode, TeachFeedback, TeachSession, utcnow
 from app.rendering.atlas import MoveAtlas, check_atlas
-from app.services.labels import SQLiteLabelWriter, Unauthenticated
 from app.services.participants import CurrentParticipant, completion_code_of, submit_instructions
 from app.services.study import RunningStudy
 from pipeline.actions import ACTIONS
@@ -322,164 +319,6 @@ def complete(db: Session, rt: TeachRuntime, who: CurrentParticipant) -> dict:
         code, status, platform, raw = p.completion_code, p.status, p.platform, dict(p.raw_ids)
     return {"completion_code": code, "status": status,
             "submit": submit_instructions(rt.rs, platform, raw, code, "completed")}
-
-
-# ---------------------------------------------------------------- SQLite: plain sqlite3, group commit
-_SQL_PARTICIPANT = "SELECT id, status FROM participants WHERE token_hash = ? AND study_id = ?"
-_SQL_COUNT = "SELECT count(*) FROM teach_feedback WHERE participant_id = ?"
-_SQL_SESSION = "SELECT seed, plan, classifier FROM teach_sessions WHERE participant_id = ?"
-_SQL_ANSWERS = "SELECT answer FROM teach_feedback WHERE participant_id = ? ORDER BY seq"
-_SQL_EPISODES = ("SELECT episode, taught, episode_return FROM teach_episodes WHERE participant_id = ? "
-                 "ORDER BY episode")
-_SQL_STORED = "SELECT answer FROM teach_feedback WHERE participant_id = ? AND episode = ? AND step = ?"
-_FEEDBACK_COLUMNS = ("participant_id", "seq", "episode", "step", "state_x", "state_y", "action", "answer", "decision",
-                     "value", "reward", "response_ms", "created_at")
-_EPISODE_COLUMNS = ("participant_id", "episode", "taught", "episode_return", "created_at")
-_SQL_INSERT_FEEDBACK = (f"INSERT INTO teach_feedback ({', '.join(_FEEDBACK_COLUMNS)}) "
-                        f"VALUES ({', '.join('?' * len(_FEEDBACK_COLUMNS))})")
-_SQL_INSERT_EPISODE = (f"INSERT INTO teach_episodes ({', '.join(_EPISODE_COLUMNS)}) "
-                       f"VALUES ({', '.join('?' * len(_EPISODE_COLUMNS))})")
-
-
-@dataclass(slots=True)
-class TeachWrite:
-    """One answer for :class:`SQLiteTeachWriter`: who (by token hash), what, and (when queued) the
-    loop and future its request awaits. ``_advanced``: the learner and outcome of an answer that
-    moved a learner on in memory and waits for its COMMIT."""
-
-    runtime: TeachRuntime
-    token_hash: str
-    episode: int
-    step: int
-    answer: str
-    response_ms: int
-    loop: object = None
-    future: object = None
-    _participant: int | None = None
-    _live: _Live | None = None
-    _advanced: AnswerOutcome | None = None
-
-
-class SQLiteTeachWriter(SQLiteLabelWriter):
-    """The label writer's group commit, saving teach answers: one answer = the participant lookup,
-    the learner's step and its rows, in the group's ``BEGIN IMMEDIATE`` ... ``COMMIT``.
-
-    Every learner change of an answer on this file happens under the process's writer lock
-    (on the event loop through ``save_now``, or in the writer thread), so answers of one
-    participant take turns without the learner's own lock. The answer count is checked in
-    the transaction, so a learner behind what another process committed is rebuilt first.
-    After the COMMIT the in-memory copy takes the answer (its count, its episodes) and the
-    reply is built; if the transaction fails, every learner the group moved on is dropped
-    (the next request rebuilds it from what was committed) and each answer is retried alone.
-
-    Why: through the ORM an answer cost about 1.6 ms of server CPU besides the learner's
-    0.3 ms (BENCHMARKS.md, teach mode); the label PUT's plain-sqlite3 path costs a fraction.
-    """
-
-    def save_now(self, write: TeachWrite):
-        try:
-            outcome = super().save_now(write)
-        except BaseException:
-            _abort(write)
-            raise
-        return None if outcome is None else _finish(write, outcome)
-
-    def _transaction(self, group: list[TeachWrite]) -> list:
-        try:
-            outcomes = super()._transaction(group)
-        except BaseException:
-            for write in group:
-                _abort(write)
-            raise
-        return [_finish(w, o) for w, o in zip(group, outcomes)]
-
-    def _save(self, conn, w: TeachWrite):
-        """The answer's work in the open transaction: an exception object (nothing written) or True."""
-        rt = w.runtime
-        who = conn.execute(_SQL_PARTICIPANT, (w.token_hash, rt.rs.study.id)).fetchone()
-        if who is None:
-            return Unauthenticated()
-        participant_id, status = who
-        if status == "submitted":
-            return TeachConflict(SUBMITTED_DETAIL)
-        try:
-            _check_answer_offered(rt, w.answer)
-        except ValueError as e:
-            return e
-        answered = conn.execute(_SQL_COUNT, (participant_id,)).fetchone()[0]
-        live = rt._slot(participant_id)
-        if live is None or live.answered != answered:
-            live = _sqlite_rebuild(conn, rt, participant_id)
-            if live is None:
-                return TeachConflict("this session has no learner yet; POST /api/teach/session first")
-        learner = live.learner
-        w._participant, w._live = participant_id, live
-        if (w.episode, w.step) != (learner.episode_, learner.step_) or learner.done_:
-            stored = conn.execute(_SQL_STORED, (participant_id, w.episode, w.step)).fetchone()
-            try:
-                check_retry(stored and stored[0], w.episode, w.step, w.answer, learner)
-            except TeachConflict as e:
-                return e
-            return True
-        w._advanced = outcome = learner.answer(DELTA_OF_ANSWER[w.answer])
-        feedback, episodes = outcome_rows(participant_id, live.answered, outcome, w.answer, w.response_ms,
-                                          rt.plan, self._timestamp(utcnow()))
-        conn.execute(_SQL_INSERT_FEEDBACK, tuple(feedback[c] for c in _FEEDBACK_COLUMNS))
-        if episodes:
-            conn.executemany(_SQL_INSERT_EPISODE, [tuple(e[c] for c in _EPISODE_COLUMNS) for e in episodes])
-        return True
-
-
-def _sqlite_rebuild(conn, rt: TeachRuntime, participant_id: int) -> _Live | None:
-    """:func:`_load_live`'s rebuild, read through the writer's sqlite3 connection."""
-    row = conn.execute(_SQL_SESSION, (participant_id,)).fetchone()
-    if row is None:
-        return None
-    seed, plan, classifier = row
-    answers = [a for (a,) in conn.execute(_SQL_ANSWERS, (participant_id,))]
-    episodes = [{"episode": e, "taught": bool(t), "return": r}
-                for e, t, r in conn.execute(_SQL_EPISODES, (participant_id,))]
-    return _live_from_stored(rt, participant_id, json.loads(plan), seed,
-                             None if classifier is None else json.loads(classifier), answers, episodes)
-
-
-def _abort(w: TeachWrite) -> None:
-    """The transaction of ``w`` failed: drop the learner it used (moved on, or rebuilt from rows of
-    this transaction that are now rolled back), so the next request rebuilds it from what was committed."""
-    if w._participant is not None:
-        w.runtime.forget(w._participant)
-    w._participant, w._live, w._advanced = None, None, None
-
-
-def _finish(w: TeachWrite, outcome):
-    """After the COMMIT: the in-memory copy takes the answer; the reply's state (or the outcome's exception)."""
-    if isinstance(outcome, BaseException):
-        return outcome
-    live, advanced = w._live, w._advanced
-    w._participant, w._live, w._advanced = None, None, None
-    if advanced is not None:
-        _committed(live, advanced)
-    return state_body(w.runtime, live.learner, live.episodes, live.answered)
-
-
-_TEACH_WRITERS = PerSQLiteFile(SQLiteTeachWriter)
-
-
-def sqlite_teach_writer(engine) -> SQLiteTeachWriter | None:
-    """The teach answers' group-commit writer of a SQLite file ``engine`` (started on first use); None otherwise."""
-    return _TEACH_WRITERS.get(engine)
-
-
-async def answer_on_sqlite(writer: SQLiteTeachWriter, rt: TeachRuntime, token: str | None, episode: int, step: int,
-                           answer_text: str, response_ms: int) -> dict:
-    """The answer endpoint on a SQLite file: the new state after COMMIT; Unauthenticated, TeachConflict or
-    ValueError (422) for a refused answer, with nothing written; a storage fault propagates (503)."""
-    if not token or len(token) > 128:
-        raise Unauthenticated()
-    outcome = await writer.save(TeachWrite(rt, token_hash(token), episode, step, answer_text, response_ms))
-    if isinstance(outcome, BaseException):  # a refusal from the loop; a queued one other than 401 is raised by save
-        raise outcome
-    return outcome
 
 
 def stored_sessions(db: Session) -> list[tuple[Participant, TeachSession, list[TeachFeedback], list[TeachEpisode]]]:

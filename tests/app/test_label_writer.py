@@ -15,7 +15,7 @@ from sqlalchemy import func, select
 from app.core.config import load_settings
 from app.main import create_app
 from app.models import Label, LabelEvent
-from app.services import labels as label_service
+from app.services.stores import sqlite as sqlite_store
 from tests.app.utils.participants import ADMIN_TOKEN, every_action, start_participant
 
 
@@ -34,13 +34,13 @@ def app(tmp_path, media_root):
 def queued(monkeypatch):
     """Count the labels handed to the writer thread."""
     calls = []
-    real_submit = label_service.SQLiteLabelWriter.submit
+    real_submit = sqlite_store.SQLiteLabelWriter.submit
 
     def submit(self, write):
         calls.append((write.clip, write.step))
         return real_submit(self, write)
 
-    monkeypatch.setattr(label_service.SQLiteLabelWriter, "submit", submit)
+    monkeypatch.setattr(sqlite_store.SQLiteLabelWriter, "submit", submit)
     return calls
 
 

@@ -1,15 +1,14 @@
 """Storage behaviours that must hold on every supported database, run on SQLite and a real PostgreSQL.
 
 The ``database_url`` fixture (tests/conftest.py) gives each test an empty database
-of its own on both backends: migrations up and down, label upsert idempotency, and
+of its own on both backends: migrations up and down, the label store's idempotency, and
 exactly one row per participant x clip x step when many requests race.
 """
 
 from __future__ import annotations
 
 import asyncio
-from concurrent.futures import ThreadPoolExecutor
-from threading import Barrier
+from types import SimpleNamespace
 
 import httpx
 import psycopg
@@ -22,16 +21,21 @@ import app.core.db
 from app.core.config import load_settings
 from app.core.db import alembic_config, make_engine, session_factory, upgrade_to_head
 from app.core.faults import RETRY_AFTER_S, STORAGE_FAULT_DETAIL
+from app.core.security import token_hash
 from app.main import create_app
 from app.models import Label, LabelEvent, Participant, StudyMeta
-from app.services.labels import (LabelWrite, PostgresLabelWriter, RevisionLimit, SessionFinished, Unauthenticated,
-                                 save_label)
+from app.services.labels import RevisionLimit, SessionFinished, Unauthenticated
+from app.services.stores.base import LabelWrite, stores_for
+from app.services.stores.postgres import PostgresLabelWriter, postgres_conninfo
 from pipeline.study import load_study
 from tests import pg
 from tests.app.utils.participants import ADMIN_TOKEN, start_participant
 from tests.participants import run_crowd
 
 TABLES = {"study_meta", "participants", "labels", "label_events"}
+#: the session token of the participant_id fixture's participant
+TOKEN = "label-store-test-token"
+TOKEN_HASH = token_hash(TOKEN)
 
 
 @pytest.fixture
@@ -49,7 +53,7 @@ def participant_id(engine) -> int:
         db.add(StudyMeta(digest=study.digest(), study_id=study.id, definition={}))
         db.flush()
         p = Participant(study_id=study.id, study_digest=study.digest(), pseudonym="p" * 32, platform="synthetic",
-                        token_hash="t" * 64, clip_order="0-1-2-3", status="started", raw_ids={})
+                        token_hash=TOKEN_HASH, clip_order="0-1-2-3", status="started", raw_ids={})
         db.add(p)
         db.commit()
         return p.id
@@ -84,51 +88,49 @@ def rows_for(engine, participant_id: int, model) -> list:
                           .order_by(model.id)).scalars().all()
 
 
+def run_label_stores(engine, n: int, work):
+    """``work(*stores)`` with ``n`` label stores of ``engine``'s database (as many server workers) (see run_with)."""
+    return run_with(lambda: stores_for(engine, session_factory(engine)).labels, n, work)
+
+
+#: what the label store reads of the running study
+RUNNING = SimpleNamespace(study=load_study(), max_revisions=20)
+
+
+def save(store, clip, step, label, response_ms=900):
+    return store.save_label(RUNNING, TOKEN, clip, step, label, response_ms)
+
+
 def test_repeating_a_label_is_idempotent_and_a_change_is_one_event(engine, participant_id):
-    make = session_factory(engine)
-    with make() as db:
-        first = save_label(db, participant_id, 0, 0, "good", 900)
-        again = save_label(db, participant_id, 0, 0, "good", 950)
-        changed = save_label(db, participant_id, 0, 0, "bad", 1200)
-    assert (first.revision, first.changed) == (1, True)
-    assert (again.revision, again.changed) == (1, False)
-    assert (changed.revision, changed.changed) == (2, True)
+    async def work(store):
+        return [await save(store, 0, 0, label, ms) for label, ms in (("good", 900), ("good", 950), ("bad", 1200))]
+
+    assert run_label_stores(engine, 1, work) == [1, 1, 2]
     [row] = rows_for(engine, participant_id, Label)
     assert (row.label, row.response_ms, row.revision) == ("bad", 1200, 2)
     assert [(e.label, e.revision) for e in rows_for(engine, participant_id, LabelEvent)] == [("good", 1), ("bad", 2)]
 
 
-def race(engine, n: int, call) -> list:
-    """Run ``call(db, i)`` in ``n`` threads that start together, each with its own Session."""
-    make = session_factory(engine)
-    barrier = Barrier(n)
-
-    def one(i: int):
-        with make() as db:
-            barrier.wait()
-            return call(db, i)
-
-    with ThreadPoolExecutor(n) as pool:
-        return list(pool.map(one, range(n)))
-
-
 def test_concurrent_identical_puts_leave_one_row_and_one_event(engine, participant_id):
-    results = race(engine, 8, lambda db, i: save_label(db, participant_id, 1, 2, "good", 700 + i))
-    assert all(r.revision == 1 for r in results)
-    assert sum(r.changed for r in results) == 1
+    async def work(one, two):
+        return await asyncio.gather(*(save(one if i % 2 else two, 1, 2, "good", 700 + i) for i in range(8)))
+
+    assert run_label_stores(engine, 2, work) == [1] * 8
     assert len(rows_for(engine, participant_id, Label)) == 1
     assert len(rows_for(engine, participant_id, LabelEvent)) == 1
 
 
 def test_concurrent_different_puts_keep_the_revision_history_exact(engine, participant_id):
-    """Racing changes are serialised: revisions 1..n, one event each, the row is the last change.
-
-    Without a row lock (SELECT ... FOR UPDATE) two changes on PostgreSQL read the
-    same revision and both write revision + 1: a lost update in the history.
-    """
+    """Racing changes through two workers' stores are serialised: revisions 1..n, one event each, the
+    row is the last change (a lost update would write one revision twice)."""
     labels = ["good", "bad"] * 4
-    for clip in range(4):
-        race(engine, len(labels), lambda db, i: save_label(db, participant_id, clip, 0, labels[i], 500 + i))
+
+    async def work(one, two):
+        for clip in range(4):
+            await asyncio.gather(*(save(one if i % 2 else two, clip, 0, labels[i], 500 + i)
+                                   for i in range(len(labels))))
+
+    run_label_stores(engine, 2, work)
     rows = {r.clip: r for r in rows_for(engine, participant_id, Label)}
     assert sorted(rows) == [0, 1, 2, 3]
     for clip, row in rows.items():
@@ -140,7 +142,11 @@ def test_concurrent_different_puts_keep_the_revision_history_exact(engine, parti
 def test_concurrent_puts_to_every_action_store_each_once(engine, participant_id):
     actions = [(a.clip, a.step) for a in load_study().shown_actions()]
     work = actions * 3  # every action three times, all at once
-    race(engine, len(work), lambda db, i: save_label(db, participant_id, *work[i], "bad", 1000))
+
+    async def race(one, two):
+        return await asyncio.gather(*(save(one if i % 2 else two, *w, "bad", 1000) for i, w in enumerate(work)))
+
+    assert run_label_stores(engine, 2, race) == [1] * len(work)
     stored = [(r.clip, r.step) for r in rows_for(engine, participant_id, Label)]
     assert sorted(stored) == sorted(actions)
 
@@ -185,7 +191,6 @@ def test_more_clients_than_connections_never_deadlock(database_url, media_root, 
 
 on_postgres = pytest.mark.parametrize("database_url", [pytest.param("postgres", marks=pytest.mark.postgres)],
                                       indirect=True)
-TOKEN_HASH = "t" * 64  # the participant_id fixture's
 
 
 def write(clip=0, step=0, label="good", response_ms=900, *, token=TOKEN_HASH, max_revisions=20) -> LabelWrite:
@@ -208,13 +213,13 @@ def run_with(make, n: int, work):
 
 def run_writers(engine, n_writers: int, work):
     """``work(*writers)`` with ``n_writers`` label writers on ``engine`` (see run_with)."""
-    return run_with(lambda: PostgresLabelWriter.for_engine(engine), n_writers, work)
+    return run_with(lambda: PostgresLabelWriter(postgres_conninfo(engine)), n_writers, work)
 
 
 @on_postgres
-def test_postgres_writer_keeps_every_rule_of_save_label(engine, participant_id):
+def test_postgres_writer_keeps_every_rule_of_a_label_save(engine, participant_id):
     """Repeat is a no-op, a change bumps the revision and logs an event, the cap refuses, unknown tokens
-    and finished sessions are refused: the rules of save_label and the FastAPI route."""
+    and finished sessions are refused: the rules of app.services.labels, as the SQLite store keeps them."""
     async def work(writer):
         outcomes = [await writer.save(write(label=label, max_revisions=3)) for label in
                     ("good", "good", "bad", "good", "bad", "bad")]

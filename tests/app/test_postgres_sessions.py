@@ -1,5 +1,5 @@
-"""PostgreSQL's plain-SQL session path (app.services.participants.PostgresSessions), where it differs
-from the ORM path and SQLite's: several workers, row locks, its own connection.
+"""PostgreSQL's session store (app.services.stores.postgres.PostgresSessionStore), where it differs
+from SQLite's: several workers, row locks, its own connection.
 
 The rules themselves (proof of possession, completion, freezing) are tested on both databases by
 the API tests under tests/app, which on PostgreSQL take this path through the app's lifespan.
@@ -12,15 +12,16 @@ import asyncio
 import psycopg
 import pytest
 import sqlalchemy as sa
-from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
 from app.core.faults import RETRY_AFTER_S, STORAGE_FAULT_DETAIL
 from app.core.security import token_hash
 from app.models import Label, LabelEvent, Participant
-from app.services.labels import LabelWrite, PostgresConnection, PostgresLabelWriter, SessionFinished
-from app.services.participants import (STARTED_ELSEWHERE, PostgresSessions, SessionConflict, complete_session,
-                                       current_participant, start_session)
+from app.services.labels import SessionFinished
+from app.services.participants import STARTED_ELSEWHERE, SessionConflict, current_participant
+from app.services.stores.base import LabelWrite
+from app.services.stores.postgres import (PostgresConnection, PostgresLabelWriter, PostgresSessionStore,
+                                          postgres_conninfo)
 from tests.app.test_postgres import run_with
 from tests.app.utils.participants import every_action, label_all, mturk_ids, start_participant
 
@@ -29,8 +30,8 @@ on_postgres = pytest.mark.parametrize("database_url", [pytest.param("postgres", 
 
 
 def run_workers(app, n_workers: int, work):
-    """``work(*sessions)`` with ``n_workers`` PostgresSessions on the app's database (see run_with)."""
-    return run_with(lambda: PostgresSessions.for_engine(app.state.engine), n_workers, work)
+    """``work(*sessions)`` with ``n_workers`` session stores on the app's database (see run_with)."""
+    return run_with(lambda: PostgresSessionStore(postgres_conninfo(app.state.engine)), n_workers, work)
 
 
 def participants(app) -> list[Participant]:
@@ -42,13 +43,13 @@ def participants(app) -> list[Participant]:
 def test_session_requests_on_postgres_take_the_sql_path(client, monkeypatch):
     calls = []
     for name in ("start", "progress", "complete"):
-        real = getattr(PostgresSessions, name)
+        real = getattr(PostgresSessionStore, name)
 
         async def counted(self, *args, _real=real, _name=name, **kwargs):
             calls.append(_name)
             return await _real(self, *args, **kwargs)
 
-        monkeypatch.setattr(PostgresSessions, name, counted)
+        monkeypatch.setattr(PostgresSessionStore, name, counted)
     session = start_participant(client)
     assert session["status_code"] == 201 and session["labels"] == [] and session["next"] is not None
     label_all(client, session)
@@ -125,7 +126,7 @@ def test_completion_freezes_labels_sent_at_the_same_time_through_another_worker(
 
     async def work(sessions, other):
         started, _ = await sessions.start(rs, "mturk", mturk_ids())
-        writer = PostgresLabelWriter.for_engine(app.state.engine)
+        writer = PostgresLabelWriter(postgres_conninfo(app.state.engine))
         try:
             def change(clip, step, label):
                 return LabelWrite(token_hash(started["token"]), rs.study.id, clip, step, label, 800,
@@ -154,30 +155,30 @@ def test_completion_freezes_labels_sent_at_the_same_time_through_another_worker(
 
 
 @on_postgres
-def test_the_sql_path_gives_the_orm_paths_bodies(app, client):
-    """The same requests through PostgresSessions and through start_session/complete_session answer alike,
-    and each path reads back what the other stored."""
+def test_each_worker_reads_back_what_another_stored(app, client):
+    """Sessions started on one worker's store are completed on another's, and completing again on the
+    first gives what the second stored (the bodies of every request are compared across stores by
+    tests/app/test_stores.py)."""
     rs = app.state.running_study
-    sql_started, created = run_workers(app, 1, lambda sessions: sessions.start(rs, "mturk", mturk_ids("W1", "A1")))
-    with Session(app.state.engine) as db:
-        orm = start_session(db, rs, "mturk", mturk_ids("W2", "A2"))
-        db.commit()
-        orm_order, orm_token = [int(c) for c in orm.participant.clip_order.split("-")], orm.token
-    assert created and orm.created and sql_started["labels"] == [] and sql_started["status"] == "started"
-    assert orm_order == rs.order_for(2) and sql_started["clip_order"] == rs.order_for(1)
-    for token in (sql_started["token"], orm_token):
-        label_all(client, {"headers": {"X-Session-Token": token}})
-    sql_done = run_workers(app, 1, lambda sessions: sessions.complete(rs, sql_started["token"]))
-    with Session(app.state.engine) as db:
-        orm_done = complete_session(db, rs, current_participant(db, rs, orm_token))
-    for done, assignment in ((sql_done, "A1"), (orm_done, "A2")):
-        assert (done["status"], done["outcome"]) == ("completed", "completed")
-        assert done["submit"]["fields"] == {"assignmentId": assignment, "completionCode": done["completion_code"]}
-    assert sql_done["submit"]["action"] == orm_done["submit"]["action"]
-    # completing again gives what is stored, whichever path stored it
-    assert run_workers(app, 1, lambda sessions: sessions.complete(rs, orm_token)) == orm_done
-    with Session(app.state.engine) as db:
-        assert complete_session(db, rs, current_participant(db, rs, sql_started["token"])) == sql_done
+
+    async def start_both(one, two):
+        return await one.start(rs, "mturk", mturk_ids("W1", "A1")), await two.start(rs, "mturk", mturk_ids("W2", "A2"))
+
+    (first, created_first), (second, created_second) = run_workers(app, 2, start_both)
+    assert created_first and created_second
+    assert (first["clip_order"], second["clip_order"]) == (rs.order_for(1), rs.order_for(2))
+    for started in (first, second):
+        label_all(client, {"headers": {"X-Session-Token": started["token"]}})
+
+    async def complete_crosswise(one, two):
+        done = [await two.complete(rs, first["token"]), await one.complete(rs, second["token"])]
+        return done, [await one.complete(rs, first["token"]), await two.complete(rs, second["token"])]
+
+    done, again = run_workers(app, 2, complete_crosswise)
+    for body, assignment in zip(done, ("A1", "A2")):
+        assert (body["status"], body["outcome"]) == ("completed", "completed")
+        assert body["submit"]["fields"] == {"assignmentId": assignment, "completionCode": body["completion_code"]}
+    assert again == done
 
 
 @on_postgres

@@ -2,47 +2,43 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
 import json
 from pathlib import Path
-
-from functools import partial
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.routing import APIRoute
 from markupsafe import Markup
 from pydantic import ValidationError
-from starlette.concurrency import run_in_threadpool
 
 from app.api.asgi import read_body, replay_receive, send_json, token_and_content_type
-from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, RunningStudyDep, require_admin, templates
+from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, require_admin, templates
 from app.api.schemas import CompleteOut, TeachAnswerIn, TeachStateOut
 from app.core.db import SessionDep
 from app.core.outputs import TEACH_REPORT_SUBDIR, latest_output_dir
 from app.services import teach as service
-from app.services.participants import current_participant
 from app.services.labels import Unauthenticated
-from app.services.teach import SUBMITTED_DETAIL, TeachConflict, TeachRuntime, answer_on_sqlite, sqlite_teach_writer
+from app.services.stores.base import LabelStore
+from app.services.teach import TeachConflict, TeachRuntime
+
 
 class TeachRoute(APIRoute):
-    """POST /api/teach/answer on a SQLite file, answered without FastAPI's per-request machinery.
+    """POST /api/teach/answer answered without FastAPI's per-request machinery.
 
     Dependency solving, the Request object and its exit stacks cost more than the answer's
     own work. A well-formed request (a JSON body that TeachAnswerIn validates from the raw
     bytes: strict, exactly what FastAPI's validation of that one schema accepts) is saved
-    here through the group-commit writer (app.services.teach.SQLiteTeachWriter), with the
-    statuses and details the endpoint gives; anything else (a body that fails validation,
-    an over-long token, PostgreSQL, every other teach endpoint) goes to FastAPI's own
-    handler, so errors and the OpenAPI schema stay FastAPI's.
+    here through the app's label store (``app.state.stores.labels``), with the statuses and
+    details the endpoint gives (:func:`answered`); anything else (a body that fails
+    validation, an over-long token, every other teach endpoint, a study not in the teach
+    mode) goes to FastAPI's own handler, so errors and the OpenAPI schema stay FastAPI's.
     """
 
     async def handle(self, scope, receive, send) -> None:
-        app = scope["app"]
-        rt = getattr(app.state, "teach_runtime", None)
-        writer = sqlite_teach_writer(app.state.engine) if rt is not None else None
-        if (self.name, scope["method"]) != ("answer", "POST") or writer is None:
+        state = scope["app"].state
+        rt = getattr(state, "teach_runtime", None)
+        if (self.name, scope["method"]) != ("answer", "POST") or rt is None:
             return await super().handle(scope, receive, send)
         token, content_type = token_and_content_type(scope)
         body, interrupted = await read_body(receive)
@@ -52,11 +48,19 @@ class TeachRoute(APIRoute):
             request = TeachAnswerIn.model_validate_json(body)
         except ValidationError:
             return await super().handle(scope, replay_receive(body, None, receive), send)
-        try:
-            state = await _answer_sqlite(writer, rt, token, request)
-        except HTTPException as e:
-            return await send_json(send, e.status_code, {"detail": e.detail})
-        await send_json(send, 200, state)
+        await send_json(send, *await answered(state.stores.labels, rt, token, request))
+
+
+async def answered(store: LabelStore, rt: TeachRuntime, token: str | None, body: TeachAnswerIn) -> tuple[int, dict]:
+    """(status, body) of POST /api/teach/answer: 200 with the state once committed, 401, 409 or 422."""
+    try:
+        return 200, await store.save_answer(rt, token, body.episode, body.step, body.answer, body.response_ms)
+    except Unauthenticated:
+        return 401, {"detail": UNAUTHENTICATED}
+    except TeachConflict as e:
+        return 409, {"detail": str(e)}
+    except ValueError as e:
+        return 422, {"detail": str(e)}
 
 
 router = APIRouter(prefix="/api/teach", tags=["teach"], route_class=TeachRoute)
@@ -94,50 +98,15 @@ def read(who: CurrentParticipantDep, db: SessionDep, rt: TeachRuntimeDep) -> dic
 
 @router.post("/answer", response_model=None,
              responses={200: {"model": TeachStateOut}, 401: {}, 404: {}, 409: {}, 422: {}})
-async def answer(body: TeachAnswerIn, db: SessionDep, rs: RunningStudyDep, rt: TeachRuntimeDep,
+async def answer(body: TeachAnswerIn, request: Request, rt: TeachRuntimeDep,
                  x_session_token: SessionToken = None) -> JSONResponse:
     """Answer the current move: 200 only once the answer is committed. 409 for another step.
 
-    This is the hot path; on a SQLite file TeachRoute answers a well-formed request before
-    this runs, and this endpoint saves through the same group-commit writer. On an in-memory
-    SQLite database it runs on the event loop; on other databases in a worker thread. The
-    body is TeachStateOut, built by the service in that shape and sent as it is (validating
-    the 37 returns again cost more than the learner's step).
+    The body is TeachStateOut, built by the service in that shape and sent as it is
+    (validating the 37 returns again cost more than the learner's step).
     """
-    writer = sqlite_teach_writer(db.get_bind())
-    if writer is not None:
-        return JSONResponse(await _answer_sqlite(writer, rt, x_session_token, body))
-    work = partial(_answer, db, rs, rt, x_session_token, body)
-    if db.get_bind().dialect.name == "sqlite":
-        return JSONResponse(work())
-    return JSONResponse(await run_in_threadpool(work))
-
-
-async def _answer_sqlite(writer, rt: TeachRuntime, token: str | None, body: TeachAnswerIn) -> dict:
-    """The answer on a SQLite file (TeachRoute's fast path and the endpoint); HTTPException for 4xx."""
-    try:
-        return await answer_on_sqlite(writer, rt, token, body.episode, body.step, body.answer, body.response_ms)
-    except Unauthenticated:
-        raise HTTPException(status_code=401, detail=UNAUTHENTICATED) from None
-    except TeachConflict as e:
-        raise _conflict(e) from None
-    except ValueError as e:
-        raise HTTPException(status_code=422, detail=str(e)) from None
-
-
-def _answer(db, rs, rt: TeachRuntime, token: str | None, body: TeachAnswerIn) -> dict:
-    """The answer endpoint's work through the ORM (PostgreSQL, in-memory SQLite); HTTPException for 4xx."""
-    who = current_participant(db, rs, token)
-    if who is None:
-        raise HTTPException(status_code=401, detail=UNAUTHENTICATED)
-    if who.status == "submitted":
-        raise HTTPException(status_code=409, detail=SUBMITTED_DETAIL)
-    try:
-        return service.answer(db, rt, who, body.episode, body.step, body.answer, body.response_ms)
-    except TeachConflict as e:
-        raise _conflict(e) from None
-    except ValueError as e:
-        raise HTTPException(status_code=422, detail=str(e)) from None
+    status, out = await answered(request.app.state.stores.labels, rt, x_session_token, body)
+    return JSONResponse(out, status_code=status)
 
 
 @router.post("/complete", response_model=CompleteOut, responses={401: {}, 404: {}, 409: {}})

@@ -1,0 +1,137 @@
+"""The participant stores' interfaces, the label write they share, and the choice of one per database.
+
+A route parses its request, calls its store and maps the outcome to a status: a body, a
+refusal returned as a value (the label save) or a domain exception (everything else):
+
+- ``Unauthenticated`` -> 401, ``PreviewForbidden`` -> 403, ``SessionConflict``,
+  ``SessionFinished``, ``RevisionLimit`` and ``TeachConflict`` -> 409, ``ValueError`` -> 422;
+- a storage fault (a full disk, a database gone) propagates as the driver's error, and
+  StorageFaultMiddleware answers 503.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.services.labels import RevisionLimit, SessionFinished, Unauthenticated
+from app.services.study import RunningStudy
+
+#: what a label save returns besides a revision (the route answers 401 / 409 / 409)
+Refusal = Unauthenticated | SessionFinished | RevisionLimit
+REFUSALS = (Unauthenticated, SessionFinished, RevisionLimit)
+#: labels committed together at most; bounds how long one group holds a writer (~30 us per label on SQLite)
+MAX_GROUP = 256
+
+
+@dataclass(slots=True)
+class LabelWrite:
+    """One label PUT: who (by token hash), what, and (when queued) the loop and future its request awaits."""
+
+    token_hash: str
+    study_id: str
+    clip: int
+    step: int
+    label: str
+    response_ms: int
+    #: the most revisions one label may reach (RunningStudy.max_revisions)
+    max_revisions: int
+    loop: asyncio.AbstractEventLoop | None = None
+    future: asyncio.Future | None = None
+    #: statements run for it so far (PostgresLabelWriter runs one again after a concurrent change)
+    tries: int = 0
+
+
+def token_ok(token: str | None) -> bool:
+    """A token that can name a session at all: present and at most 128 characters (else 401)."""
+    return bool(token) and len(token) <= 128
+
+
+@runtime_checkable
+class SessionStore(Protocol):
+    """POST /api/sessions, GET /api/session and POST /api/complete: start or resume, progress, complete.
+
+    Bodies are the response schemas' dicts (SessionStarted, SessionOut, CompleteOut), built
+    by :func:`app.services.participants.progress_body` and ``submit_instructions``.
+    """
+
+    async def start(self, rs: RunningStudy, platform: str, ids: dict,
+                    presented_token: str | None = None) -> tuple[dict, bool]:
+        """(SessionStarted body, created: a new participant). Raises PreviewForbidden, SessionConflict, ValueError."""
+        ...
+
+    async def progress(self, rs: RunningStudy, token: str | None) -> dict:
+        """The SessionOut body of the token's participant; Unauthenticated without one."""
+        ...
+
+    async def complete(self, rs: RunningStudy, token: str | None) -> dict:
+        """The CompleteOut body; Unauthenticated without a participant, SessionConflict while labels are missing."""
+        ...
+
+    async def close(self) -> None:
+        """Release what lives on the serving event loop (the store stays usable: it reconnects on next use)."""
+        ...
+
+
+@runtime_checkable
+class LabelStore(Protocol):
+    """PUT /api/labels/{clip}/{step} and POST /api/teach/answer: save one answer, acknowledged once committed."""
+
+    async def save_label(self, rs: RunningStudy, token: str | None, clip: int, step: int, label: str,
+                         response_ms: int) -> int | Refusal:
+        """The label's revision once committed, or why it was refused (nothing written).
+
+        The action and the label's offer are the route's checks (404 / 422), made before.
+        """
+        ...
+
+    async def save_answer(self, rt, token: str | None, episode: int, step: int, answer: str,
+                          response_ms: int) -> dict:
+        """The teach state (TeachStateOut body) after the committed answer of ``rt``'s (a TeachRuntime) learner.
+
+        Raises Unauthenticated, TeachConflict (409) or ValueError (422) with nothing written.
+        """
+        ...
+
+    async def close(self) -> None:
+        """Commit what is queued and release what lives on the serving event loop."""
+        ...
+
+
+@dataclass(frozen=True)
+class Stores:
+    """The two stores of one database, as the app keeps them (``app.state.stores``)."""
+
+    sessions: SessionStore
+    labels: LabelStore
+
+    async def close(self) -> None:
+        await self.labels.close()
+        await self.sessions.close()
+
+
+def stores_for(engine: Engine, sessions: sessionmaker[Session]) -> Stores:
+    """The stores of ``engine``'s database: a SQLite file or PostgreSQL through psycopg.
+
+    Raises ValueError (one line) for any other database: the participant requests have no
+    other implementation (an in-memory SQLite database is one per connection and loses the
+    migrated tables anyway).
+    """
+    from app.core.db import is_sqlite_file
+
+    if is_sqlite_file(engine):
+        from app.services.stores.sqlite import SQLiteLabelStore, SQLiteSessionStore
+
+        return Stores(SQLiteSessionStore(engine), SQLiteLabelStore(engine))
+    if engine.dialect.name == "postgresql" and engine.dialect.driver == "psycopg":
+        from app.services.stores.postgres import PostgresLabelStore, PostgresSessionStore, postgres_conninfo
+
+        conninfo = postgres_conninfo(engine)
+        return Stores(PostgresSessionStore(conninfo), PostgresLabelStore(conninfo, sessions))
+    shown = engine.url.render_as_string(hide_password=True)
+    raise ValueError(f"database {shown}: the server stores participants in a SQLite file or in PostgreSQL "
+                     "through psycopg (postgresql+psycopg://...)")

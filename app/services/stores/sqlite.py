@@ -1,0 +1,633 @@
+"""The participant store of a SQLite file: plain sqlite3, short transactions, group commit.
+
+Sessions (:class:`SQLiteSessionStore`): each request is one short transaction on the event
+loop's own connection; when this process's writer lock, that connection or the file is busy
+(or a COMMIT would fsync), the same SQL waits in a worker thread on a connection that waits.
+Labels and teach answers (:class:`SQLiteLabelStore`): :class:`SQLiteLabelWriter`'s group
+commit, committed on the event loop when nothing else writes, else by its writer thread.
+
+Every write of the process serialises on app.core.db.write_lock, like the ORM's
+write_transaction, so the dashboard's and the CLI's ORM writes take their turn with these.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import queue
+import sqlite3
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import anyio.to_thread
+from sqlalchemy import DateTime, Engine
+
+from app.core.db import PerSQLiteFile, open_sqlite_connection, rollback, write_lock
+from app.core.security import token_hash
+from app.core.stalls import traced
+from app.models import FINISHED, Participant, utcnow
+from app.services.labels import RevisionLimit, SessionFinished, Unauthenticated
+from app.services.participants import (SessionConflict, SessionRequest, clip_order_text, completion_of,
+                                       label_dicts, progress_body, resumed_raw_ids, session_request,
+                                       submit_instructions)
+from app.services.stores.base import MAX_GROUP, REFUSALS, LabelWrite, Refusal, token_ok
+from app.services.study import RunningStudy
+from app.services import teach as teach_rules
+from app.services.teach import SUBMITTED_DETAIL, TeachConflict, TeachRuntime
+from pipeline.teach import DELTA_OF_ANSWER, AnswerOutcome
+
+# ---------------------------------------------------------------- sessions
+#: the session statements (qmark style, sqlite3); PostgreSQL's store reuses them where it reads them the same
+SQLITE_BY_TOKEN = ("SELECT id, pseudonym, platform, status, clip_order, completion_code, raw_ids FROM participants "
+                   "WHERE token_hash = ? AND study_id = ?")
+SQLITE_BY_PSEUDONYM = ("SELECT id, platform, status, clip_order, raw_ids, token_hash FROM participants "
+                       "WHERE study_id = ? AND pseudonym = ?")
+SQLITE_INSERT_PARTICIPANT = (
+    "INSERT INTO participants (study_id, study_digest, pseudonym, platform, token_hash, clip_order, "
+    "status, raw_ids, completion_code, created_at, completed_at, submitted_at) "
+    "VALUES (?, ?, ?, ?, ?, '', 'started', ?, NULL, ?, NULL, NULL)")
+SQLITE_SET_ORDER = "UPDATE participants SET clip_order = ? WHERE id = ?"
+SQLITE_SET_TOKEN = "UPDATE participants SET token_hash = ? WHERE id = ?"
+SQLITE_SET_TOKEN_AND_IDS = "UPDATE participants SET token_hash = ?, raw_ids = ? WHERE id = ?"
+SQLITE_SET_CODE = "UPDATE participants SET completion_code = ? WHERE id = ?"
+SQLITE_COMPLETE = ("UPDATE participants SET completion_code = ?, status = ?, completed_at = ?, outcome = ? "
+                   "WHERE id = ?")
+SQLITE_CHECKS = ("SELECT comprehension_attempts, comprehension_passed, outcome, created_at FROM participants "
+                 "WHERE id = ?")
+SQLITE_LABELS = ("SELECT clip, step, label, response_ms, revision FROM labels WHERE participant_id = ? "
+                 "ORDER BY clip, step")
+#: ``_write``'s answer when the event loop may not do the work itself (then a worker thread waits for it)
+_BUSY = object()
+
+
+class SQLiteSessionStore:
+    """start, progress and complete in plain SQL on a SQLite file (the SessionStore of base).
+
+    A request runs first on the event loop's connection, which never waits: not for this
+    process's writer lock, not for another process (busy_timeout 0), and not for an fsync
+    (it commits there only with synchronous <= NORMAL in WAL). If it would wait, or another
+    process created the same participant meanwhile, the same work runs again in a worker
+    thread on a second connection that waits (busy_timeout 30 s) for the lock and the file.
+
+    Why: through the ORM each of these requests cost 1.5-3 ms of server CPU, most of it in
+    the ORM and in threadpool hops that compete with the event loop for the GIL. And waiting
+    in a thread on this same SQL, rather than taking a costlier path whenever the lock is
+    busy, matters under load: the label writer holds the lock for most of each second at
+    1,000 labels/s, and each ORM fallback (1.5-3 ms of CPU) kept the lock busier still.
+    Runs of bench/server.py fell into that state at random (0.55 -> 0.65-0.88 ms of server
+    CPU per request, steady p99 65-100 ms instead of 5-40 ms).
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        # the loop's connection never waits for another process and never checkpoints (the threads' do)
+        self._conn = open_sqlite_connection(engine, busy_timeout_ms=0)
+        self._conn.execute("PRAGMA wal_autocheckpoint=0")
+        self._commit_ok = self._conn.execute("PRAGMA synchronous").fetchone()[0] <= 1
+        #: the worker threads' connection: waits for other processes like the pool's connections
+        self._waiting = open_sqlite_connection(engine)
+        self._write_lock = write_lock(engine) or threading.Lock()
+        #: each connection is used by one thread at a time (tests run several event loops)
+        self._conn_lock = threading.Lock()
+        self._waiting_lock = threading.Lock()
+        columns = Participant.__table__.c
+        # values stored and read exactly as the ORM stores and reads them (the admin's and export's reads)
+        self._timestamp = columns.created_at.type.dialect_impl(engine.dialect).bind_processor(engine.dialect)
+        self._read_timestamp = columns.created_at.type.dialect_impl(engine.dialect).result_processor(
+            engine.dialect, None)
+        json_type = columns.raw_ids.type.dialect_impl(engine.dialect)
+        self._dump_json = json_type.bind_processor(engine.dialect)
+        self._load_json = json_type.result_processor(engine.dialect, None)
+
+    async def start(self, rs: RunningStudy, platform: str, ids: dict,
+                    presented_token: str | None = None) -> tuple[dict, bool]:
+        request = session_request(rs, platform, ids, presented_token)
+        return await self._write("start", lambda conn: self._start(conn, rs, platform, request))
+
+    def _start(self, conn: sqlite3.Connection, rs: RunningStudy, platform: str,
+               request: SessionRequest) -> tuple[dict, bool]:
+        row = conn.execute(SQLITE_BY_PSEUDONYM, (rs.study.id, request.pseudonym)).fetchone()
+        if row is not None:
+            participant_id, stored_platform, status, order, raw_ids, stored_token_hash = row
+            resumed = resumed_raw_ids(status, stored_platform, self._load_json(raw_ids), stored_token_hash, request)
+            if resumed is None:
+                conn.execute(SQLITE_SET_TOKEN, (request.token_hash, participant_id))
+            else:
+                conn.execute(SQLITE_SET_TOKEN_AND_IDS, (request.token_hash, self._dump_json(resumed), participant_id))
+            created = False
+        else:
+            participant_id = conn.execute(SQLITE_INSERT_PARTICIPANT, (
+                rs.study.id, rs.digest, request.pseudonym, platform, request.token_hash,
+                self._dump_json(request.raw_ids), self._timestamp(utcnow()))).lastrowid
+            order, status = clip_order_text(rs, participant_id), "started"
+            conn.execute(SQLITE_SET_ORDER, (order, participant_id))
+            created = True
+        body = self._progress(conn, rs, participant_id, request.pseudonym, status, order)
+        return {**body, "token": request.token}, created
+
+    async def progress(self, rs: RunningStudy, token: str | None) -> dict:
+        if self._conn_lock.acquire(blocking=False):
+            try:
+                return self._read(self._conn, rs, token)
+            finally:
+                self._conn_lock.release()
+        return await anyio.to_thread.run_sync(self._read_waiting, rs, token)
+
+    def _read_waiting(self, rs: RunningStudy, token: str | None) -> dict:
+        with self._waiting_lock:
+            return self._read(self._waiting, rs, token)
+
+    def _read(self, conn: sqlite3.Connection, rs: RunningStudy, token: str | None) -> dict:
+        """The SessionOut body, read in one snapshot."""
+        conn.execute("BEGIN")
+        try:
+            who = self._participant(conn, rs, token)
+            return self._progress(conn, rs, who[0], who[1], who[3], who[4])
+        finally:
+            conn.execute("COMMIT")
+
+    async def complete(self, rs: RunningStudy, token: str | None) -> dict:
+        return await self._write("complete", lambda conn: self._complete(conn, rs, token))
+
+    def _complete(self, conn: sqlite3.Connection, rs: RunningStudy, token: str | None) -> dict:
+        participant_id, name, platform, status, _order, code, raw_ids = self._participant(conn, rs, token)
+        attempts, passed, outcome, created_at = conn.execute(SQLITE_CHECKS, (participant_id,)).fetchone()
+        if outcome != "screened_out":  # screened out: the code was given with the last comprehension answer
+            labels = label_dicts(conn.execute(SQLITE_LABELS, (participant_id,)))
+            now = utcnow()
+            new_code, new_status, outcome = completion_of(rs, platform, name, status, code, outcome, attempts,
+                                                          passed, self._read_timestamp(created_at), labels, now)
+            if status == "started":
+                conn.execute(SQLITE_COMPLETE, (new_code, new_status, self._timestamp(now), outcome, participant_id))
+            elif new_code != code:
+                conn.execute(SQLITE_SET_CODE, (new_code, participant_id))
+            code, status = new_code, new_status
+        return {"completion_code": code, "status": status, "outcome": outcome,
+                "submit": submit_instructions(rs, platform, self._load_json(raw_ids), code, outcome)}
+
+    async def close(self) -> None:
+        """Nothing lives on the event loop: the connections close with the engine (:meth:`dispose`)."""
+
+    def _participant(self, conn: sqlite3.Connection, rs: RunningStudy, token: str | None) -> tuple:
+        """The caller's participants row (as SQLITE_BY_TOKEN selects it); Unauthenticated if none."""
+        row = conn.execute(SQLITE_BY_TOKEN, (token_hash(token), rs.study.id)).fetchone() if token_ok(token) else None
+        if row is None:
+            raise Unauthenticated()
+        return row
+
+    @staticmethod
+    def _progress(conn: sqlite3.Connection, rs: RunningStudy, participant_id: int, name: str, status: str,
+                  order_text: str) -> dict:
+        return progress_body(rs, name, status, order_text, label_dicts(conn.execute(SQLITE_LABELS, (participant_id,))))
+
+    async def _write(self, name: str, work: Callable[[sqlite3.Connection], Any]) -> Any:
+        """``work(conn)`` in one BEGIN IMMEDIATE ... COMMIT under the writer lock: on the event loop if
+        that need not wait, else in a worker thread that waits. An exception from ``work`` rolls back
+        and propagates."""
+        outcome = self._write_now(name, work)
+        if outcome is _BUSY:
+            outcome = await anyio.to_thread.run_sync(self._write_waiting, name, work)
+        return outcome
+
+    def _write_now(self, name: str, work):
+        """``_write`` on the calling thread, never waiting; _BUSY if it would wait or must run again."""
+        if not self._commit_ok or not self._write_lock.acquire(blocking=False):
+            return _BUSY
+        try:
+            if not self._conn_lock.acquire(blocking=False):
+                return _BUSY
+            try:
+                conn = self._conn
+                try:
+                    conn.execute("BEGIN IMMEDIATE")
+                except sqlite3.OperationalError:  # "database is locked": another process is writing
+                    return _BUSY
+                return self._run(conn, name, work)
+            except sqlite3.IntegrityError:  # another process created this participant: the retry resumes it
+                return _BUSY
+            finally:
+                self._conn_lock.release()
+        finally:
+            self._write_lock.release()
+
+    def _write_waiting(self, name: str, work):
+        """``_write`` in a worker thread: waits for the writer lock, the connection and the file."""
+        for attempt in range(2):
+            with self._write_lock, self._waiting_lock:
+                conn = self._waiting
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    return self._run(conn, name, work)
+                except sqlite3.IntegrityError:  # another process inserted this participant meanwhile
+                    if attempt:
+                        raise SessionConflict("this participant is being created by another request; "
+                                              "try again") from None
+        raise AssertionError("unreachable")
+
+    @staticmethod
+    def _run(conn: sqlite3.Connection, name: str, work):
+        """``work(conn)`` then COMMIT, in the transaction just begun; rolled back if anything fails."""
+        try:
+            with traced("session_sql", work=name):
+                outcome = work(conn)
+                conn.execute("COMMIT")
+        except BaseException:
+            rollback(conn)
+            raise
+        return outcome
+
+    def dispose(self) -> None:
+        with self._conn_lock:
+            self._conn.close()
+        with self._waiting_lock:
+            self._waiting.close()
+
+
+# ---------------------------------------------------------------- labels: group commit
+#: a label's statements (qmark style, sqlite3)
+SQLITE_PARTICIPANT_STATUS = "SELECT id, status FROM participants WHERE token_hash = ? AND study_id = ?"
+SQLITE_LABEL = "SELECT id, label, revision FROM labels WHERE participant_id = ? AND clip = ? AND step = ?"
+SQLITE_INSERT_LABEL = ("INSERT INTO labels (participant_id, clip, step, label, response_ms, revision, "
+                       "created_at, updated_at) VALUES (?, ?, ?, ?, ?, 1, ?, ?)")
+SQLITE_UPDATE_LABEL = "UPDATE labels SET label = ?, response_ms = ?, revision = ?, updated_at = ? WHERE id = ?"
+SQLITE_INSERT_EVENT = ("INSERT INTO label_events (participant_id, clip, step, label, response_ms, revision, "
+                       "created_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
+
+
+class SQLiteLabelWriter:
+    """Group commit for SQLite: one thread owns one connection and saves queued labels together.
+
+    Each request's future gets its revision only after the COMMIT of the group that holds
+    its label has returned (acknowledged = committed). The token lookup and the status
+    check run in that same transaction, so a session submitted just before cannot write.
+    A group is one ``BEGIN IMMEDIATE`` ... ``COMMIT`` under this process's writer lock
+    (app.core.db.write_lock), so it serialises with every other writer of the process.
+
+    Why: on a 2-core machine a threadpool hop per label (and a commit per label) cost
+    more than the database work itself; with 200 participants the queue fills while one
+    group commits and the next group takes all of it. When nothing is committing,
+    ``save_now`` commits the label on the event loop itself, which is cheaper still.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self._conn = open_sqlite_connection(engine)  # autocommit mode: the writer issues BEGIN/COMMIT itself
+        self._lock = write_lock(engine) or threading.Lock()
+        #: timestamps stored exactly as the ORM and the text() path store them
+        self._timestamp = DateTime(timezone=True).dialect_impl(engine.dialect).bind_processor(engine.dialect)
+        self._queue: queue.SimpleQueue[LabelWrite | None] = queue.SimpleQueue()
+        #: writes submitted and not yet committed (or failed)
+        self._pending = 0
+        self._pending_lock = threading.Lock()
+        # The event loop's own connection for save_now: never waits for another process
+        # (busy_timeout 0) and never checkpoints (that is left to the threads' connections).
+        self._inline = open_sqlite_connection(engine, busy_timeout_ms=0)
+        self._inline.execute("PRAGMA wal_autocheckpoint=0")
+        #: commit on the caller's thread only where a COMMIT does not fsync (WAL, synchronous <= NORMAL)
+        self._inline_ok = self._inline.execute("PRAGMA synchronous").fetchone()[0] <= 1
+        self._thread = threading.Thread(target=self._run, name="sqlite-label-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, write: LabelWrite) -> None:
+        with self._pending_lock:
+            self._pending += 1
+        self._queue.put(write)
+
+    def save_now(self, write: LabelWrite):
+        """Save on the calling thread (the event loop) when that cannot wait; else None.
+
+        Returns the outcome (revision or Unauthenticated/SessionFinished/RevisionLimit) after COMMIT,
+        or None when another writer of this process holds the lock, a submitted write
+        has not committed yet (this one must not overtake it), another process holds
+        the database, or a COMMIT would fsync: then ``submit`` it to the writer thread,
+        which waits. The transaction is ~0.05 ms; handing it to the thread and back
+        costs ~0.15 ms of the loop's CPU.
+        """
+        if not self._inline_ok or not self._lock.acquire(blocking=False):
+            return None
+        conn = self._inline
+        try:
+            if self._pending:
+                return None
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+            except sqlite3.OperationalError:  # "database is locked": another process is writing
+                return None
+            try:
+                outcome = self._save(conn, write)
+                conn.execute("COMMIT")
+            except BaseException:
+                rollback(conn)
+                raise
+            return outcome
+        finally:
+            self._lock.release()
+
+    async def save(self, write: LabelWrite) -> int | Refusal:
+        """The revision once the label is committed, or why it was refused: on the loop or through the thread."""
+        outcome = self.save_now(write)
+        if outcome is not None:
+            return outcome
+        write.loop = asyncio.get_running_loop()
+        write.future = write.loop.create_future()
+        self.submit(write)
+        try:
+            return await write.future
+        except REFUSALS as refusal:
+            return refusal
+
+    def close(self) -> None:
+        """Finish what is queued, stop the thread and close its connection."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join(timeout=30)
+
+    def _run(self) -> None:
+        try:
+            while True:
+                first = self._queue.get()
+                if first is None:
+                    return
+                group = [first]
+                while len(group) < MAX_GROUP:
+                    try:
+                        item = self._queue.get_nowait()
+                    except queue.Empty:
+                        break
+                    if item is None:
+                        self._queue.put(None)  # stop after this group
+                        break
+                    group.append(item)
+                outcomes = self._commit_group(group)
+                with self._pending_lock:
+                    self._pending -= len(group)
+                _deliver(group, outcomes)
+        finally:
+            self._conn.close()
+            with self._lock:
+                self._inline.close()
+
+    def _commit_group(self, group: list[LabelWrite]) -> list:
+        """Revisions or exceptions, one per write, all from one committed transaction.
+
+        If the group's transaction fails, each write is retried alone, so one bad write
+        fails only its own request.
+        """
+        try:
+            return self._transaction(group)
+        except Exception as e:
+            if len(group) == 1:
+                return [e]
+        outcomes = []
+        for write in group:
+            try:
+                outcomes.extend(self._transaction([write]))
+            except Exception as e:
+                outcomes.append(e)
+        return outcomes
+
+    def _transaction(self, group: list[LabelWrite]) -> list:
+        conn = self._conn
+        with self._lock, traced("label_group", size=len(group)):
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                outcomes = [self._save(conn, w) for w in group]
+                conn.execute("COMMIT")
+            except BaseException:
+                rollback(conn)
+                raise
+        return outcomes
+
+    def _save(self, conn, w: LabelWrite):
+        who = conn.execute(SQLITE_PARTICIPANT_STATUS, (w.token_hash, w.study_id)).fetchone()
+        if who is None:
+            return Unauthenticated()
+        participant_id, status = who
+        if status in FINISHED:
+            return SessionFinished()
+        row = conn.execute(SQLITE_LABEL, (participant_id, w.clip, w.step)).fetchone()
+        now = self._timestamp(utcnow())
+        if row is None:
+            revision = 1
+            conn.execute(SQLITE_INSERT_LABEL, (participant_id, w.clip, w.step, w.label, w.response_ms, now, now))
+        elif row[1] == w.label:
+            return row[2]
+        elif row[2] >= w.max_revisions:
+            return RevisionLimit(w.max_revisions)
+        else:
+            revision = row[2] + 1
+            conn.execute(SQLITE_UPDATE_LABEL, (w.label, w.response_ms, revision, now, row[0]))
+        conn.execute(SQLITE_INSERT_EVENT, (participant_id, w.clip, w.step, w.label, w.response_ms, revision, now))
+        return revision
+
+
+def _deliver(group: list[LabelWrite], outcomes: list) -> None:
+    """Hand each outcome to its request's event loop: one wake-up per loop, not per label."""
+    by_loop: dict[asyncio.AbstractEventLoop, list] = {}
+    for write, outcome in zip(group, outcomes):
+        by_loop.setdefault(write.loop, []).append((write.future, outcome))
+    for loop, pairs in by_loop.items():
+        try:
+            loop.call_soon_threadsafe(_resolve, pairs)
+        except RuntimeError:  # that loop has closed: nobody is waiting any more
+            pass
+
+
+def _resolve(pairs: list) -> None:
+    for future, outcome in pairs:
+        if future.done():  # the request was cancelled (client gone); its label is committed anyway
+            continue
+        if isinstance(outcome, BaseException):
+            future.set_exception(outcome)
+        else:
+            future.set_result(outcome)
+
+
+# ---------------------------------------------------------------- teach answers: the same group commit
+#: a teach answer's statements (the learner's rebuild reads the session and its answers)
+SQLITE_TEACH_COUNT = "SELECT count(*) FROM teach_feedback WHERE participant_id = ?"
+SQLITE_TEACH_SESSION = "SELECT seed, plan, classifier FROM teach_sessions WHERE participant_id = ?"
+SQLITE_TEACH_ANSWERS = "SELECT answer FROM teach_feedback WHERE participant_id = ? ORDER BY seq"
+SQLITE_TEACH_EPISODES = ("SELECT episode, taught, episode_return FROM teach_episodes WHERE participant_id = ? "
+                         "ORDER BY episode")
+SQLITE_TEACH_STORED = "SELECT answer FROM teach_feedback WHERE participant_id = ? AND episode = ? AND step = ?"
+_FEEDBACK_COLUMNS = ("participant_id", "seq", "episode", "step", "state_x", "state_y", "action", "answer", "decision",
+                     "value", "reward", "response_ms", "created_at")
+_EPISODE_COLUMNS = ("participant_id", "episode", "taught", "episode_return", "created_at")
+SQLITE_INSERT_FEEDBACK = (f"INSERT INTO teach_feedback ({', '.join(_FEEDBACK_COLUMNS)}) "
+                          f"VALUES ({', '.join('?' * len(_FEEDBACK_COLUMNS))})")
+SQLITE_INSERT_EPISODE = (f"INSERT INTO teach_episodes ({', '.join(_EPISODE_COLUMNS)}) "
+                         f"VALUES ({', '.join('?' * len(_EPISODE_COLUMNS))})")
+
+
+@dataclass(slots=True)
+class TeachWrite:
+    """One answer for :class:`SQLiteTeachWriter`: who (by token hash), what, and (when queued) the
+    loop and future its request awaits. ``_advanced``: the learner and outcome of an answer that
+    moved a learner on in memory and waits for its COMMIT."""
+
+    runtime: TeachRuntime
+    token_hash: str
+    episode: int
+    step: int
+    answer: str
+    response_ms: int
+    loop: object = None
+    future: object = None
+    _participant: int | None = None
+    _live: teach_rules._Live | None = None
+    _advanced: AnswerOutcome | None = None
+
+
+class SQLiteTeachWriter(SQLiteLabelWriter):
+    """The label writer's group commit, saving teach answers: one answer = the participant lookup,
+    the learner's step and its rows, in the group's ``BEGIN IMMEDIATE`` ... ``COMMIT``.
+
+    Every learner change of an answer on this file happens under the process's writer lock
+    (on the event loop through ``save_now``, or in the writer thread), so answers of one
+    participant take turns without the learner's own lock. The answer count is checked in
+    the transaction, so a learner behind what another process committed is rebuilt first.
+    After the COMMIT the in-memory copy takes the answer (its count, its episodes) and the
+    reply is built; if the transaction fails, every learner the group moved on is dropped
+    (the next request rebuilds it from what was committed) and each answer is retried alone.
+
+    Why: through the ORM an answer cost about 1.6 ms of server CPU besides the learner's
+    0.3 ms (BENCHMARKS.md, teach mode); the label PUT's plain-sqlite3 path costs a fraction.
+    """
+
+    def save_now(self, write: TeachWrite):
+        try:
+            outcome = super().save_now(write)
+        except BaseException:
+            _abort(write)
+            raise
+        return None if outcome is None else _finish(write, outcome)
+
+    def _transaction(self, group: list[TeachWrite]) -> list:
+        try:
+            outcomes = super()._transaction(group)
+        except BaseException:
+            for write in group:
+                _abort(write)
+            raise
+        return [_finish(w, o) for w, o in zip(group, outcomes)]
+
+    def _save(self, conn, w: TeachWrite):
+        """The answer's work in the open transaction: an exception object (nothing written) or True."""
+        rt = w.runtime
+        who = conn.execute(SQLITE_PARTICIPANT_STATUS, (w.token_hash, rt.rs.study.id)).fetchone()
+        if who is None:
+            return Unauthenticated()
+        participant_id, status = who
+        if status == "submitted":
+            return TeachConflict(SUBMITTED_DETAIL)
+        try:
+            teach_rules._check_answer_offered(rt, w.answer)
+        except ValueError as e:
+            return e
+        answered = conn.execute(SQLITE_TEACH_COUNT, (participant_id,)).fetchone()[0]
+        live = rt._slot(participant_id)
+        if live is None or live.answered != answered:
+            live = _sqlite_rebuild(conn, rt, participant_id)
+            if live is None:
+                return TeachConflict("this session has no learner yet; POST /api/teach/session first")
+        learner = live.learner
+        w._participant, w._live = participant_id, live
+        if (w.episode, w.step) != (learner.episode_, learner.step_) or learner.done_:
+            stored = conn.execute(SQLITE_TEACH_STORED, (participant_id, w.episode, w.step)).fetchone()
+            try:
+                teach_rules.check_retry(stored and stored[0], w.episode, w.step, w.answer, learner)
+            except TeachConflict as e:
+                return e
+            return True
+        w._advanced = outcome = learner.answer(DELTA_OF_ANSWER[w.answer])
+        feedback, episodes = teach_rules.outcome_rows(participant_id, live.answered, outcome, w.answer,
+                                                      w.response_ms, rt.plan, self._timestamp(utcnow()))
+        conn.execute(SQLITE_INSERT_FEEDBACK, tuple(feedback[c] for c in _FEEDBACK_COLUMNS))
+        if episodes:
+            conn.executemany(SQLITE_INSERT_EPISODE, [tuple(e[c] for c in _EPISODE_COLUMNS) for e in episodes])
+        return True
+
+
+def _sqlite_rebuild(conn, rt: TeachRuntime, participant_id: int) -> teach_rules._Live | None:
+    """:func:`_load_live`'s rebuild, read through the writer's sqlite3 connection."""
+    row = conn.execute(SQLITE_TEACH_SESSION, (participant_id,)).fetchone()
+    if row is None:
+        return None
+    seed, plan, classifier = row
+    answers = [a for (a,) in conn.execute(SQLITE_TEACH_ANSWERS, (participant_id,))]
+    episodes = [{"episode": e, "taught": bool(t), "return": r}
+                for e, t, r in conn.execute(SQLITE_TEACH_EPISODES, (participant_id,))]
+    return teach_rules._live_from_stored(rt, participant_id, json.loads(plan), seed,
+                             None if classifier is None else json.loads(classifier), answers, episodes)
+
+
+def _abort(w: TeachWrite) -> None:
+    """The transaction of ``w`` failed: drop the learner it used (moved on, or rebuilt from rows of
+    this transaction that are now rolled back), so the next request rebuilds it from what was committed."""
+    if w._participant is not None:
+        w.runtime.forget(w._participant)
+    w._participant, w._live, w._advanced = None, None, None
+
+
+def _finish(w: TeachWrite, outcome):
+    """After the COMMIT: the in-memory copy takes the answer; the reply's state (or the outcome's exception)."""
+    if isinstance(outcome, BaseException):
+        return outcome
+    live, advanced = w._live, w._advanced
+    w._participant, w._live, w._advanced = None, None, None
+    if advanced is not None:
+        teach_rules._committed(live, advanced)
+    return teach_rules.state_body(w.runtime, live.learner, live.episodes, live.answered)
+
+
+# ---------------------------------------------------------------- the store
+_SESSION_STORES = PerSQLiteFile(SQLiteSessionStore, close=SQLiteSessionStore.dispose)
+_LABEL_WRITERS = PerSQLiteFile(SQLiteLabelWriter)
+_TEACH_WRITERS = PerSQLiteFile(SQLiteTeachWriter)
+
+
+def sqlite_session_store(engine: Engine) -> SQLiteSessionStore:
+    """The session store of a SQLite file ``engine`` (made on first use; closed with the engine)."""
+    return _SESSION_STORES.get(engine)
+
+
+def sqlite_label_writer(engine: Engine) -> SQLiteLabelWriter:
+    """The label group-commit writer of a SQLite file ``engine`` (started on first use; stops with the engine)."""
+    return _LABEL_WRITERS.get(engine)
+
+
+def sqlite_teach_writer(engine: Engine) -> SQLiteTeachWriter:
+    """The teach answers' group-commit writer of a SQLite file ``engine``, likewise."""
+    return _TEACH_WRITERS.get(engine)
+
+
+class SQLiteLabelStore:
+    """save_label and save_answer through the file's group-commit writers (the LabelStore of base).
+
+    The writers start on first use (a label study never starts the teach writer) and stop
+    with the engine, after committing what is queued.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self._engine = engine
+
+    async def save_label(self, rs: RunningStudy, token: str | None, clip: int, step: int, label: str,
+                         response_ms: int) -> int | Refusal:
+        if not token_ok(token):
+            return Unauthenticated()
+        return await sqlite_label_writer(self._engine).save(
+            LabelWrite(token_hash(token), rs.study.id, clip, step, label, response_ms, rs.max_revisions))
+
+    async def save_answer(self, rt: TeachRuntime, token: str | None, episode: int, step: int, answer: str,
+                          response_ms: int) -> dict:
+        if not token_ok(token):
+            raise Unauthenticated()
+        outcome = await sqlite_teach_writer(self._engine).save(
+            TeachWrite(rt, token_hash(token), episode, step, answer, response_ms))
+        if isinstance(outcome, BaseException):  # a refusal from the loop; a queued one other than 401 is raised
+            raise outcome
+        return outcome
+
+    async def close(self) -> None:
+        """Nothing lives on the event loop: the writers stop with the engine."""
