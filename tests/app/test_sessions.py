@@ -165,3 +165,44 @@ def test_session_requests_wait_for_the_writer_lock_on_the_sql_path_never_the_orm
     assert replies["start"].status_code == 201, replies["start"].text
     assert replies["complete"].status_code == 200 and replies["complete"].json()["status"] == "completed"
     assert client.get("/api/session", headers=finished["headers"]).json()["status"] == "completed"
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_session_requests_wait_for_another_process_holding_the_file(client, monkeypatch):
+    """While another process (here: a connection outside this server) holds SQLite's write lock, a
+    session start and a completion wait for it on the store's waiting connection and answer once it
+    is released: never an error, and never FastAPI's endpoint."""
+    import sqlite3
+    import threading
+    import time
+
+    from fastapi.routing import APIRoute
+
+    finished = start_participant(client)
+    label_all(client, finished)
+
+    def no_fallback(*args, **kwargs):
+        raise AssertionError("a session request took FastAPI's endpoint")
+
+    monkeypatch.setattr(APIRoute, "handle", no_fallback)
+    other = sqlite3.connect(client.app.state.engine.url.database, isolation_level=None)
+    replies: dict[str, object] = {}
+    requests = {
+        "start": lambda: client.post("/api/sessions", json={"platform": "mturk", "consent": True,
+                                                            **mturk_ids("WORKER3", "ASSIGN3")}),
+        "complete": lambda: client.post("/api/complete", headers=finished["headers"]),
+    }
+    try:
+        other.execute("BEGIN IMMEDIATE")
+        threads = [threading.Thread(target=lambda n=name: replies.__setitem__(n, requests[n]())) for name in requests]
+        for t in threads:
+            t.start()
+        time.sleep(0.3)
+        assert not replies  # both wait for the other process
+        other.execute("COMMIT")
+        for t in threads:
+            t.join(timeout=30)
+    finally:
+        other.close()
+    assert replies["start"].status_code == 201, replies["start"].text
+    assert replies["complete"].status_code == 200 and replies["complete"].json()["status"] == "completed"

@@ -13,10 +13,14 @@ import inspect
 import pkgutil
 import typing
 
+import pytest
+import sqlalchemy as sa
+
 from app.core.config import load_settings
+from app.core.db import session_factory
 from app.main import create_app
 from app.services import stores
-from app.services.stores.base import LabelStore, SessionStore, Stores
+from app.services.stores.base import LabelStore, SessionStore, Stores, stores_for
 from tests.app.utils.participants import ADMIN_TOKEN, SUBMIT_TO, every_action, mturk_ids
 
 INTERFACES = (SessionStore, LabelStore)
@@ -138,3 +142,12 @@ def test_every_store_answers_the_same_requests_as_sqlites(app, tmp_path, media_r
     assert {"SessionConflict", "PreviewForbidden", "ValueError", "Unauthenticated", "RevisionLimit",
             "SessionFinished"} <= kinds
     assert expected[-1][1]["submit"] == {"kind": "link"} and SUBMIT_TO.rstrip("/") in str(expected)
+
+
+def test_a_database_without_a_store_is_refused_in_one_line():
+    """An in-memory SQLite database (one per connection, without the migrated tables) has no participant store."""
+    for url in ("sqlite://", "sqlite:///:memory:"):
+        engine = sa.create_engine(url)
+        with pytest.raises(ValueError, match="SQLite file or in PostgreSQL through psycopg") as refused:
+            stores_for(engine, session_factory(engine))
+        assert "\n" not in str(refused.value)
