@@ -29,7 +29,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timedelta, UTC
 from typing import NamedTuple
 
 import numpy as np
@@ -38,7 +38,7 @@ from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session, aliased
 
 from app.core.db import write_transaction
-from app.export import export_participant_rows
+from app.services.export import export_participant_rows
 from app.models import Label, LabelEvent, Participant
 from app.services.crowd_quality import CrowdQuality, FiguresWorker, agreement_of, agreement_of_labels, plain_rows
 from app.services.overview import crowd_figures, quality_page, status_lines, study_overview
@@ -185,7 +185,7 @@ class DashboardFigures:
                 flag: str | None = None, page: int = 1) -> dict:
         """Status counts, the newest participants' progress, per-action label shares and the quality
         overview (app.services.overview.study_overview; ``flag`` and ``page`` pick its table rows)."""
-        now = now or datetime.now(timezone.utc)
+        now = now or datetime.now(UTC)
         with self._lock:
             self._follow(db)
             by_action = {key: Counter() for key in self._rs.actions}

@@ -28,9 +28,9 @@ from app.services.labels import RevisionLimit, SessionFinished, Unauthenticated
 from app.services.stores.base import LabelWrite, stores_for
 from app.services.stores.postgres import PostgresLabelWriter, postgres_conninfo
 from pipeline.study import load_study
-from tests import pg
+from app import throwaway_postgres as pg
 from tests.app.utils.participants import ADMIN_TOKEN, start_participant
-from tests.participants import run_crowd
+from app.crowd_client import run_crowd
 
 TABLES = {"study_meta", "participants", "labels", "label_events"}
 #: the session token of the participant_id fixture's participant

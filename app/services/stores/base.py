@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import asyncio
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol, TypeGuard, runtime_checkable
 
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -46,9 +46,9 @@ class LabelWrite:
     tries: int = 0
 
 
-def token_ok(token: str | None) -> bool:
+def token_ok(token: str | None) -> TypeGuard[str]:
     """A token that can name a session at all: present and at most 128 characters (else 401)."""
-    return bool(token) and len(token) <= 128
+    return token is not None and 0 < len(token) <= 128
 
 
 @runtime_checkable

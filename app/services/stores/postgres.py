@@ -367,10 +367,8 @@ class PostgresLabelWriter:
         return [postgres_outcome(row, w) for row, w in zip(rows, group)]
 
 
-def postgres_conninfo(engine: Engine) -> str | None:
-    """psycopg's connection string for a ``postgresql+psycopg`` engine's database; None for any other."""
-    if engine.dialect.name != "postgresql" or engine.dialect.driver != "psycopg":
-        return None
+def postgres_conninfo(engine: Engine) -> str:
+    """psycopg's connection string for a ``postgresql+psycopg`` engine's database."""
     return engine.url.set(drivername="postgresql").render_as_string(hide_password=False)
 
 
