@@ -17,10 +17,10 @@ import weakref
 from collections.abc import AsyncIterator, Iterator
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, cast
 
 from fastapi import Depends, Request
-from sqlalchemy import Engine, create_engine, event, pool
+from sqlalchemy import Connection, Engine, create_engine, event, pool
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
@@ -47,7 +47,8 @@ def pool_capacity(engine: Engine) -> int:
     Read from the pool itself (SQLAlchemy keeps max_overflow only as ``_max_overflow``),
     so that whatever built the engine, the answer is the pool's real capacity.
     """
-    return engine.pool.size() + max(getattr(engine.pool, "_max_overflow", 0), 0)
+    queue_pool = cast(pool.QueuePool, engine.pool)  # the docstring's premise: Pool itself has no size()
+    return queue_pool.size() + max(getattr(queue_pool, "_max_overflow", 0), 0)
 
 
 def is_sqlite_file(engine: Engine) -> bool:
@@ -95,6 +96,7 @@ def open_sqlite_connection(engine: Engine, *, busy_timeout_ms: int = 30000) -> s
     for an engine it did not make). Outside the pool so that a connection kept open for
     good never takes one from requests (DatabaseSlotsMiddleware counts on the pool's capacity).
     """
+    assert engine.url.database, "an engine on a SQLite file"
     connection = sqlite3.connect(engine.url.database, timeout=busy_timeout_ms / 1000, check_same_thread=False,
                                  isolation_level=None)
     try:
@@ -291,7 +293,7 @@ class WalCheckpointer:
             self._thread.join(timeout=10)
 
 
-def write_lock(engine: Engine) -> threading.Lock | None:
+def write_lock(engine: Engine | Connection) -> threading.Lock | None:
     """This process's SQLite writer lock for ``engine`` (None for other databases)."""
     return _WRITE_LOCKS.get(id(engine))
 
@@ -450,7 +452,8 @@ def existing_database(url: str, what: str) -> Iterator[Session]:
         with Session(engine) as db:
             yield db
     except SQLAlchemyError as e:
-        first = str(e.orig if getattr(e, "orig", None) is not None else e).splitlines()[0]
+        orig = getattr(e, "orig", None)
+        first = str(orig if orig is not None else e).splitlines()[0]
         raise ValueError(f"--db {shown}: cannot read {what}: {first}") from None
     finally:
         engine.dispose()

@@ -11,8 +11,9 @@ import hmac
 import uuid
 from dataclasses import dataclass
 from datetime import datetime, timedelta, UTC
+from typing import cast
 
-from sqlalchemy import func, select, text, update
+from sqlalchemy import CursorResult, func, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -184,10 +185,10 @@ def submit_instructions(rs: RunningStudy, platform: str, raw: dict, code: str, o
 def mark_submitted(db: Session, who: CurrentParticipant) -> str:
     """Record that the page handed the completion to the platform; completed -> submitted."""
     with write_transaction(db):
-        result = db.execute(
+        result = cast(CursorResult, db.execute(  # an UPDATE's result is a CursorResult, with rowcount
             update(Participant).where(Participant.id == who.id, Participant.status.in_(FINISHED))
             .values(status="submitted", submitted_at=func.coalesce(Participant.submitted_at, utcnow()))
-        )
+        ))
         if result.rowcount == 0:
             raise SessionConflict("the session is not completed yet")
     return "submitted"
