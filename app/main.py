@@ -20,7 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from app.api.routes import admin, checks, export, labels, replay, sessions, teach
+from app.api.routes import admin, export, sessions
 from app.api.routes import study as study_routes
 from app.core.config import Settings, get_settings
 from app.core.db import (WalCheckpointer, ensure_sqlite_directory, is_sqlite_file, make_engine, pool_capacity,
@@ -38,8 +38,8 @@ from app.services.limits import SessionStartLimits
 from app.services.participants import PostgresSessions
 from app.study_media import StudyMedia, find_rendered, load_media_set
 from app.services.study import RunningStudy, record_study
-from app.rendering.atlas import MoveAtlas, find_atlas
-from app.services.teach import TeachRuntime
+from app.modes import mode_of, mode_serving
+from app.modes.base import Assets
 from pipeline.study import StudyDefinition, load_study
 
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
@@ -48,12 +48,14 @@ HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 
 def create_app(settings: Settings | None = None, *, study: StudyDefinition | None = None,
-               media: StudyMedia | None = None, atlas: MoveAtlas | None = None) -> FastAPI:
+               media: StudyMedia | None = None, assets: Assets | None = None) -> FastAPI:
     """The app for ``settings`` (default: the environment). Migrates the database to head.
 
     ``media`` defaults to the rendered directory of ``study`` under MEDIA_DIR;
-    raises ValueError when there is none (run ``clear-study render``). A teach-mode
-    study also needs its move atlas (``atlas``, by default found under MEDIA_DIR).
+    raises ValueError when there is none (run ``clear-study render``). A mode that renders
+    more than the clips (the teach mode's move atlas: app.modes) also needs that
+    (``assets``, by default found under MEDIA_DIR). The study's mode chooses the
+    participant page, the routers, the runtime and the dashboard's panel.
     """
     settings = settings or get_settings()
     study = study or load_study(settings.STUDY_FILE)
@@ -95,13 +97,14 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     app.state.dashboard = DashboardFigures(running)
     with sessionmaker() as db:  # the dashboard's one full read, here rather than in its first request
         app.state.dashboard.warm_up(db)
-    app.state.teach_runtime = None
-    if study.mode == "teach":
-        atlas = atlas or find_atlas(study, settings.media_dir)
-        if atlas is None:
-            raise ValueError(f"no move atlas for teach study {study.id!r} under {settings.media_dir}; "
+    mode = app.state.mode = mode_of(study)
+    if mode.render is not None:
+        assets = assets or mode.render.find(study, settings.media_dir)
+        if assets is None:
+            raise ValueError(f"no {mode.render.name} for {mode.name} study {study.id!r} under {settings.media_dir}; "
                              "run `clear-study render` or start `clear-study serve` without --no-render")
-        app.state.teach_runtime = TeachRuntime(running, atlas)
+    #: the state the mode's endpoints share (the teach mode's learners), or None
+    app.state.runtime = mode.runtime(running, assets) if mode.runtime is not None else None
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.openapi = lambda: plain_error_openapi(app)
@@ -111,13 +114,13 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     app.add_middleware(SingleValuedHeadersMiddleware)
     app.add_middleware(DatabaseSlotsMiddleware, slots=pool_capacity(engine))
     app.add_middleware(SecurityHeadersMiddleware)
-    for module in (study_routes, sessions, labels, checks, admin, export, replay, teach):
-        app.include_router(module.router)
-    app.include_router(teach.admin_router)
+    # the routers of every mode, then this mode's own: another mode's endpoints answer 404 here
+    for router in (study_routes.router, sessions.router, admin.router, export.router, *mode.routers):
+        app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.mount("/media", StaticFiles(directory=media.directory), name="media")
-    if study.mode == "teach":
-        app.mount("/atlas", StaticFiles(directory=atlas.directory), name="atlas")
+    if mode.render is not None:
+        app.mount(mode.render.url, StaticFiles(directory=assets.directory), name=mode.render.url.strip("/"))
     return app
 
 
@@ -174,11 +177,17 @@ def _limit_worker_threads(n_threads: int):
 
 
 async def _http_error(request: Request, exc: StarletteHTTPException):
-    """FastAPI's answer to an HTTPException, with a 405's Allow listing every route of the path.
+    """FastAPI's answer to an HTTPException, with a 405's Allow listing every route of the path,
+    and a 404 for another study mode's endpoint that says so.
 
     Starlette's 405 names the methods of the first route whose path matched only, so a path
     served by two routes (GET and POST /api/teach/session) answered ``Allow: POST``.
     """
+    if exc.status_code == 404 and exc.detail == "Not Found":  # no route matched (a route's own 404 has its detail)
+        owner = mode_serving(request.scope)
+        if owner is not None and owner is not request.app.state.mode:
+            exc = StarletteHTTPException(404, f"this study is in the {request.app.state.mode.name} mode; "
+                                              f"{request.url.path} is the {owner.name} mode's")
     if exc.status_code == 405:
         routes = request.app.router.routes
         allowed = [method for method in HTTP_METHODS

@@ -153,7 +153,7 @@ def in_process(sessions: int, profile: bool) -> None:
                                  ADMIN_TOKEN="bench-admin-token-0123456789", PSEUDONYM_SECRET="bench-pseudonym-secret",
                                  ENVIRONMENT="development", ONE_SESSION_PER_WORKER=None,
                                  SESSION_BURST_PER_CLIENT=100_000)
-        app = create_app(settings, study=study, media=media, atlas=atlas)
+        app = create_app(settings, study=study, media=media, assets=atlas)
         with TestClient(app) as client:
             states = {}
             for i in range(sessions):

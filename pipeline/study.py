@@ -44,6 +44,8 @@ Outcome = Literal["completed", "screened_out", "failed_checks"]
 #: The per-participant quality flags of :mod:`pipeline.quality`.
 FlagName = Literal["speeding", "straightlining", "failed_catch", "comprehension", "time_on_task", "low_agreement"]
 CODE_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+#: the mode of a study whose TOML names none: the paper's labelling study
+DEFAULT_MODE = "label"
 
 
 class StudyPath(_Frozen):
@@ -246,16 +248,17 @@ class StudyDefinition(_Frozen):
     platforms: StudyPlatforms = StudyPlatforms()
     camera: StudyCamera = StudyCamera()
     mode: Literal["label", "teach"] = Field(
-        default="label", description="label: participants label the clips; teach: they teach a learner live")
+        default=DEFAULT_MODE, description="label: participants label the clips; teach: they teach a learner live")
     teach: TeachSettings | None = Field(default=None, description="the teach mode's settings (mode = 'teach')")
 
     @model_validator(mode="after")
     def _check(self) -> "StudyDefinition":
         n = self.grid_size
-        if self.mode == "label" and self.teach is not None:
+        if self.mode == "teach":
+            if self.teach is None:
+                object.__setattr__(self, "teach", TeachSettings())
+        elif self.teach is not None:
             raise ValueError("a [teach] table needs mode = 'teach'")
-        if self.mode == "teach" and self.teach is None:
-            object.__setattr__(self, "teach", TeachSettings())
         for label, cell in (("start", self.start), ("goal", self.goal), ("distractor", self.distractor)):
             _check_cell(cell, n, label)
         if self.goal == self.distractor:
@@ -353,11 +356,11 @@ class StudyDefinition(_Frozen):
     def digest(self) -> str:
         """SHA-256 of the canonical JSON of this definition (keys sorted).
 
-        A labelling study leaves out ``mode`` and ``teach``, so its digest (and the media
-        cached under it) is what it was before the teach mode existed.
+        A study in the default mode (labelling) leaves out ``mode`` and ``teach``, so its
+        digest (and the media cached under it) is what it was before the teach mode existed.
         """
         data = self.model_dump(mode="json")
-        if self.mode == "label":
+        if self.mode == DEFAULT_MODE:
             data.pop("mode")
             data.pop("teach")
         blob = json.dumps(data, sort_keys=True, separators=(",", ":"))

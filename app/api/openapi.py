@@ -63,8 +63,9 @@ def _study_rules(components: dict, rs) -> None:
     """What this deployment accepts beyond the pydantic models: the study's label values
     (``not_sure`` only where offered) and the turkSubmitTo allowlist, so that a body valid
     under the document is never refused for them."""
-    labels = ["good", "bad"] + (["not_sure"] if rs.study.allow_not_sure else [])
-    components["LabelIn"]["properties"]["label"]["enum"] = labels
+    if "LabelIn" in components:  # served by the label mode only (app.modes)
+        labels = ["good", "bad"] + (["not_sure"] if rs.study.allow_not_sure else [])
+        components["LabelIn"]["properties"]["label"]["enum"] = labels
     origins = "|".join(re.escape(o.rstrip("/")) for o in rs.turk_submit_origins)
     for branch in components["SessionCreate"]["properties"]["turk_submit_to"].get("anyOf", []):
         if branch.get("type") == "string":

@@ -25,6 +25,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from app.core.config import load_settings
+    from app.modes import mode_of
     from app.rendering import ensure_rendered
     from pipeline.study import load_study
 
@@ -57,12 +58,10 @@ def run(args: argparse.Namespace) -> int:
         f"{state}: {len(m['clips'])} clips of {m['study_id']} at {m['width']}x{m['height']} {m['fps']} fps "
         f"in {rendered.directory}"
     )
-    if study.mode == "teach":
-        from app.rendering.atlas import ensure_atlas
-
-        atlas = ensure_atlas(study, out, progress=True, width=m["width"], height=m["height"], fps=m["fps"],
+    step = mode_of(study).render  # what the study's mode renders besides the clips (the move atlas)
+    if step is not None:
+        assets = step.ensure(study, out, progress=True, width=m["width"], height=m["height"], fps=m["fps"],
                              force=args.force)
-        state = "rendered" if atlas.fresh else "cached"
-        print(f"{state}: the move atlas of {m['study_id']} ({len(atlas.manifest['cells'])} cells x "
-              f"{len(atlas.manifest['actions'])} moves) in {atlas.directory}")
+        state = "rendered" if assets.fresh else "cached"
+        print(f"{state}: the {step.name} of {m['study_id']} ({step.summary(assets)}) in {assets.directory}")
     return 0

@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
                                    height=settings.VIDEO_HEIGHT, fps=settings.VIDEO_FPS)
         media = StudyMedia(directory=Path(rendered.directory), manifest=rendered.manifest)
     verify_media_files(media)
-    atlas = _teach_atlas(args, study, settings, media_root) if study.mode == "teach" else None
+    assets = _mode_assets(args, study, settings, media_root)
 
     import uvicorn
 
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     if args.workers == 1:
         from app.main import create_app
 
-        app = create_app(settings, study=study, media=media, atlas=atlas)
+        app = create_app(settings, study=study, media=media, assets=assets)
         _print_urls(args.host, args.port, settings, generated_token, media, workers=1)
         uvicorn.run(app, workers=1, **server_options)
         return 0
@@ -123,21 +123,25 @@ def _raise_open_files_limit(max_connections: int) -> None:
         resource.setrlimit(resource.RLIMIT_NOFILE, (needed, hard))
 
 
-def _teach_atlas(args: argparse.Namespace, study, settings, media_root: Path):
-    """A teach-mode study's move atlas, rendered (or resumed) unless found, as the clips are."""
-    from app.rendering.atlas import ensure_atlas, find_atlas, write_placeholder_atlas
+def _mode_assets(args: argparse.Namespace, study, settings, media_root: Path):
+    """What the study's mode renders besides the clips (the teach mode's move atlas), found,
+    rendered or resumed as the clips are; None for a mode that needs nothing more."""
+    from app.modes import mode_of
 
+    step = mode_of(study).render
+    if step is None:
+        return None
     if args.placeholder_videos:
-        return write_placeholder_atlas(study, media_root)
+        return step.placeholder(study, media_root)
     if args.no_render:
-        atlas = find_atlas(study, media_root)
-        if atlas is None:
-            raise ValueError(f"--no-render: no move atlas for study {study.id!r} under {media_root}; "
+        assets = step.find(study, media_root)
+        if assets is None:
+            raise ValueError(f"--no-render: no {step.name} for study {study.id!r} under {media_root}; "
                              "run `clear-study render` first")
-        return atlas
-    print(f"Rendering the missing move atlas of study {study.id!r} into {media_root} …", file=sys.stderr)
-    return ensure_atlas(study, media_root, progress=True, width=settings.VIDEO_WIDTH, height=settings.VIDEO_HEIGHT,
-                        fps=settings.VIDEO_FPS)
+        return assets
+    print(f"Rendering the missing {step.name} of study {study.id!r} into {media_root} …", file=sys.stderr)
+    return step.ensure(study, media_root, progress=True, width=settings.VIDEO_WIDTH, height=settings.VIDEO_HEIGHT,
+                       fps=settings.VIDEO_FPS)
 
 
 def _check_port_free(host: str, port: int) -> None:

@@ -49,10 +49,6 @@ class TeachConflict(Exception):
     """The answer is for a step that is not the current one, or the session is over (HTTP 409)."""
 
 
-class NotTeachStudy(Exception):
-    """The running study is not in the teach mode (HTTP 404)."""
-
-
 @dataclass
 class _Live:
     learner: TeachLearner
@@ -67,8 +63,8 @@ class TeachRuntime:
 
     def __init__(self, rs: RunningStudy, atlas: MoveAtlas) -> None:
         study = rs.study
-        if study.mode != "teach":
-            raise NotTeachStudy(f"study {study.id!r} is not in the teach mode")
+        if study.teach is None:  # pipeline.study gives every teach-mode study its [teach] settings
+            raise ValueError(f"study {study.id!r} is not in the teach mode")
         self.rs = rs
         check_atlas(study, atlas.manifest)
         self.atlas = atlas
@@ -134,11 +130,11 @@ class TeachRuntime:
         return len(self._live)
 
 
-def teach_page_config(rt: TeachRuntime, platform: str, ids: dict) -> dict:
-    """What the teach page's script needs before its first request."""
+def teach_page_config(rt: TeachRuntime) -> dict:
+    """The teach page's own part of its script's config (the platform and its IDs are the route's)."""
     plan = rt.plan
-    return {"platform": platform, "ids": ids, "study_id": rt.rs.study.id, "taught_episodes": plan.taught,
-            "steps_per_episode": plan.task.n_steps, "allow_no_answer": rt.settings.allow_no_answer}
+    return {"study_id": rt.rs.study.id, "taught_episodes": plan.taught, "steps_per_episode": plan.task.n_steps,
+            "allow_no_answer": rt.settings.allow_no_answer}
 
 
 def rebuild_learner(session: TeachSession, answers: list[str]) -> tuple[TeachLearner, list[AnswerOutcome]]:

@@ -98,22 +98,33 @@ def cli_markdown() -> str:
 
 
 def openapi_schema() -> dict[str, Any]:
-    """The OpenAPI schema of the app as ``clear-study serve`` builds it, from a throwaway instance."""
+    """The OpenAPI schema of the app as ``clear-study serve`` builds it, from a throwaway instance
+    per study mode (each serves only its own endpoints, app.modes): the union of their paths
+    and schemas, each mode's from its example study."""
     from app.core.config import load_settings
     from app.main import create_app
+    from app.modes import MODES
     from app.study_media import write_placeholder_media
     from pipeline.study import load_study
 
-    with tempfile.TemporaryDirectory(prefix="clear-study-docs-") as tmp:
-        study = load_study()
-        media = write_placeholder_media(study, Path(tmp) / "media")
-        settings = load_settings(DATA_DIR=Path(tmp), ENVIRONMENT="development", ADMIN_TOKEN="docs-build-only",
-                                 PSEUDONYM_SECRET="docs-build-only", DATABASE_URL=None, MEDIA_DIR=None)
-        app = create_app(settings, study=study, media=media)
-        try:
-            return app.openapi()
-        finally:
-            app.state.engine.dispose()
+    merged: dict[str, Any] = {}
+    for mode in MODES.values():
+        with tempfile.TemporaryDirectory(prefix="clear-study-docs-") as tmp:
+            study = load_study(mode.example_study)
+            media = write_placeholder_media(study, Path(tmp) / "media")
+            assets = mode.render.placeholder(study, Path(tmp) / "media") if mode.render is not None else None
+            settings = load_settings(DATA_DIR=Path(tmp), ENVIRONMENT="development", ADMIN_TOKEN="docs-build-only",
+                                     PSEUDONYM_SECRET="docs-build-only", DATABASE_URL=None, MEDIA_DIR=None)
+            app = create_app(settings, study=study, media=media, assets=assets)
+            try:
+                schema = app.openapi()
+            finally:
+                app.state.engine.dispose()
+        if not merged:
+            merged = {**schema, "paths": {}, "components": {"schemas": {}}}
+        merged["paths"].update(schema.get("paths", {}))
+        merged["components"]["schemas"].update(schema.get("components", {}).get("schemas", {}))
+    return merged
 
 
 def _schema_type(schema: dict[str, Any]) -> str:

@@ -1,10 +1,9 @@
-"""A 405's Allow header lists every method the path serves, also when two routes share the path."""
+"""A 405's Allow header lists every method the path serves (two routes on one path: tests/app/test_teach.py)."""
 
 import pytest
 
 
 @pytest.mark.parametrize(("method", "path", "allow"), [
-    ("options", "/api/teach/session", "GET, POST"),  # two routes, one path
     ("delete", "/api/session", "GET"),
     ("get", "/api/labels/0/0", "PUT"),
 ])

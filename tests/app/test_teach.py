@@ -15,51 +15,10 @@ from sqlalchemy import func, select
 
 from app.cli import main
 from app.api.schemas import TeachAnswerIn, TeachStateOut
-from app.main import create_app
-from app.rendering.atlas import write_placeholder_atlas
-from app.study_media import write_placeholder_media
 from app.models import TeachEpisode, TeachFeedback, TeachSession
-from pipeline.study import load_study
 from pipeline.teach import DELTA_OF_ANSWER, plan_from_dict, replay_answers
 from tests.app.test_strict_input import JSON_VALUES, accepted, accepted_from_json
 from tests.app.utils.participants import start_participant
-
-TEACH_TOML = "pipeline/studies/paper-teach.toml"
-
-
-@pytest.fixture(scope="module")
-def teach_study():
-    return load_study(TEACH_TOML)
-
-
-@pytest.fixture(scope="module")
-def teach_media(tmp_path_factory, teach_study):
-    return write_placeholder_media(teach_study, tmp_path_factory.mktemp("teach-media"))
-
-
-@pytest.fixture(scope="module")
-def teach_atlas(tmp_path_factory, teach_study):
-    return write_placeholder_atlas(teach_study, tmp_path_factory.mktemp("teach-atlas"))
-
-
-@pytest.fixture
-def make_teach_app(settings, teach_study, teach_media, teach_atlas):
-    apps = []
-
-    def make():
-        application = create_app(settings, study=teach_study, media=teach_media, atlas=teach_atlas)
-        apps.append(application)
-        return application
-
-    yield make
-    for application in apps:
-        application.state.engine.dispose()
-
-
-@pytest.fixture
-def teach_client(make_teach_app):
-    with TestClient(make_teach_app()) as c:
-        yield c
 
 
 def begin(client, **ids) -> tuple[dict, dict]:
@@ -161,7 +120,7 @@ def test_a_restart_mid_session_rebuilds_the_learner(make_teach_app, db):
         for text in texts[:23]:
             state = answer(first, session, state, text)
     with TestClient(make_teach_app()) as second:  # a new process: no learner in memory
-        assert second.app.state.teach_runtime is not None and len(second.app.state.teach_runtime) == 0
+        assert second.app.state.runtime is not None and len(second.app.state.runtime) == 0
         resumed = second.get("/api/teach/session", headers=session["headers"])
         assert resumed.status_code == 200 and resumed.json() == state
         for text in texts[23:]:
@@ -219,7 +178,13 @@ def test_teach_replay_bad_input_is_one_line(tmp_path, capsys):
 def test_a_labelling_study_has_no_teach_api(client):
     session = start_participant(client)
     r = client.post("/api/teach/session", headers=session["headers"])
-    assert r.status_code == 404 and r.json()["detail"] == "this study is not in the teach mode"
+    assert r.status_code == 404
+    assert r.json()["detail"] == "this study is in the label mode; /api/teach/session is the teach mode's"
+
+
+def test_405_names_both_methods_of_the_teach_session(teach_client):
+    response = teach_client.options("/api/teach/session")  # two routes, one path
+    assert response.status_code == 405 and response.headers["allow"] == "GET, POST"
 
 
 def test_the_teach_migration_creates_what_the_models_declare(tmp_path):
@@ -403,7 +368,7 @@ def test_queued_answers_are_acknowledged_only_after_their_group_commits(make_tea
 
 
 def test_no_answer_is_refused_where_the_study_does_not_offer_it(teach_client, db):
-    runtime = teach_client.app.state.teach_runtime
+    runtime = teach_client.app.state.runtime
     runtime.settings = runtime.settings.model_copy(update={"allow_no_answer": False})
     session, state = begin(teach_client)
     r = teach_client.post("/api/teach/answer", headers=session["headers"],

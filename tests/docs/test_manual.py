@@ -25,6 +25,8 @@ import yaml
 from app.cli import COMMANDS, build_parser
 from app.core.config import Settings, load_settings
 from app.main import create_app
+from app.modes import MODES
+from app.modes.base import StudyMode
 from app.study_media import write_placeholder_media
 from pipeline.study import load_study
 from tests.pg import free_port
@@ -45,15 +47,17 @@ def site(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
-def openapi(tmp_path_factory) -> dict:
-    """The OpenAPI schema of an app built as the tests in tests/app build it."""
+@pytest.fixture(scope="module", params=list(MODES))
+def openapi(request, tmp_path_factory) -> tuple[StudyMode, dict]:
+    """A study mode and the OpenAPI schema of its example study's app, built as the tests in tests/app build it."""
+    mode = MODES[request.param]
     root = tmp_path_factory.mktemp("app")
-    study = load_study()
+    study = load_study(mode.example_study)
     media = write_placeholder_media(study, root / "media")
+    assets = mode.render.placeholder(study, root / "media") if mode.render is not None else None
     settings = load_settings(DATA_DIR=root, ADMIN_TOKEN="docs-test-admin-token", ENVIRONMENT="development")
-    app = create_app(settings, study=study, media=media)
-    yield app.openapi()
+    app = create_app(settings, study=study, media=media, assets=assets)
+    yield mode, app.openapi()
     app.state.engine.dispose()
 
 
@@ -111,13 +115,14 @@ def test_the_cli_reference_lists_every_subcommand_and_option(site):
                 assert option in text, (name, option)
 
 
-def test_the_http_api_reference_lists_every_operation_of_the_schema(site, openapi):
+def test_the_http_api_reference_lists_every_operation_of_every_mode(site, openapi):
+    mode, schema = openapi
     text = page_text(site, "reference/http-api")
-    operations = [(method.upper(), path) for path, item in openapi["paths"].items() for method in item]
-    assert ("PUT", "/api/labels/{clip}/{step}") in operations
+    operations = [(method.upper(), path) for path, item in schema["paths"].items() for method in item]
+    assert ("POST", mode.completion_path) in operations
     for method, path in operations:
         assert f"{method} {path}" in text
-    for name in openapi["components"]["schemas"]:
+    for name in schema["components"]["schemas"]:
         assert name in text
 
 

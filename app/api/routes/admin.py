@@ -73,10 +73,11 @@ def dashboard(request: Request, db: SessionDep, rs: RunningStudyDep, settings: S
         raise HTTPException(status_code=422, detail=f"flag must be one of {', '.join(filter_names())}")
     minutes = settings.ABANDON_MINUTES
 
+    mode_panel = request.app.state.mode.panel  # the study mode's own panel (app.modes)
+
     def render(figures: dict) -> bytes:
-        # The replay panel (templates/admin/_replay.html) gets its data from the Jinja global
-        # replay_panel(request) that app/api/routes/replay.py registers.
         context = {"study": rs.study, "figures": figures, "overview": figures["overview"],
+                   "panel_template": mode_panel.template, "panel": mode_panel.build(request, include_debug),
                    "include_debug": include_debug, "abandon_minutes": minutes, "refresh": refresh,
                    "filters": filter_names(), "now": time.time(),
                    "updated": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}

@@ -7,8 +7,8 @@ default output), and writes ``DATA_DIR/replay/<UTC time>/``, the same place
 ``replay.json`` is "the latest replay"; ``status.json`` beside it records how
 a dashboard-started job went.
 
-The dashboard's partial ``templates/admin/_replay.html`` reads the panel through
-the Jinja global ``replay_panel(request)`` that this module registers.
+The dashboard's partial ``templates/admin/_replay.html`` shows :func:`replay_panel`, the
+label mode's panel (app.modes.label).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from fastapi import APIRouter, BackgroundTasks, Depends, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from markupsafe import Markup
 
-from app.api.deps import require_admin, templates
+from app.api.deps import require_admin
 from app.services.replay import (
     CLASSIFIERS_SUBDIR,
     REPLAY_SUBDIR,
@@ -130,8 +130,11 @@ def latest_file(request: Request, name: str) -> FileResponse:
                         filename=f"{directory.name}-{name}")
 
 
-def replay_panel(request: Request) -> dict:
-    """What templates/admin/_replay.html shows: the job's state and the latest replay's headline."""
+def replay_panel(request: Request, include_debug: bool) -> dict:
+    """What templates/admin/_replay.html shows: the job's state and the latest replay's headline.
+
+    ``include_debug`` is the dashboard's; a replay always leaves debug sessions out.
+    """
     data_dir = _data_dir(request)
     directory = latest_replay_dir(data_dir)
     panel = {
@@ -160,5 +163,3 @@ def replay_panel(request: Request) -> dict:
         }
     return panel
 
-
-templates.env.globals["replay_panel"] = replay_panel

@@ -140,6 +140,8 @@ def _progress_or_complete(sessionmaker, rs: RunningStudy, token: str | None, com
 
 
 router = APIRouter(prefix="/api", tags=["sessions"], route_class=SessionRoute)
+#: the label mode's own session endpoints (app.modes.label mounts them): its completion and the clips' failures
+label_router = APIRouter(prefix="/api", tags=["sessions"], route_class=SessionRoute)
 
 
 def _progress(db, rs: RunningStudy, participant_id: int, pseudonym: str, status: str, order: list[int]) -> dict:
@@ -187,7 +189,7 @@ def read_session(who: CurrentParticipantDep, db: SessionDep, rs: RunningStudyDep
     return _progress(db, rs, who.id, who.pseudonym, who.status, who.clip_order)
 
 
-@router.post("/complete", response_model=CompleteOut, responses={401: {}, 409: {}})
+@label_router.post("/complete", response_model=CompleteOut, responses={401: {}, 409: {}})
 def complete(who: CurrentParticipantDep, db: SessionDep, rs: RunningStudyDep) -> dict:
     """409 until every action has a committed label; then the completion code and how to submit."""
     try:
@@ -205,7 +207,7 @@ def submitted(who: CurrentParticipantDep, db: SessionDep) -> dict:
         raise HTTPException(status_code=409, detail=str(e)) from None
 
 
-@router.post("/playback-failures", status_code=201, response_model=PlaybackFailureOut,
+@label_router.post("/playback-failures", status_code=201, response_model=PlaybackFailureOut,
              responses={200: {"description": "already recorded", "model": PlaybackFailureOut}, 401: {}, 404: {}})
 def playback_failure(body: PlaybackFailureIn, who: CurrentParticipantDep, db: SessionDep, rs: RunningStudyDep,
                      response: Response) -> dict:

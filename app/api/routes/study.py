@@ -10,7 +10,6 @@ from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from app.api.deps import RunningStudyDep, templates
 from app.core.db import SessionDep
 from app.services.participants import PREVIEW_ASSIGNMENT, has_taken_part
-from app.services.teach import teach_page_config
 
 router = APIRouter(tags=["study"])
 
@@ -71,20 +70,10 @@ def study_page(
     if platform not in ("debug", "synthetic") and has_taken_part(db, rs, platform, ids):
         return templates.TemplateResponse(request=request, name="already_taken_part.html",
                                           context={"study": study, "platform": platform})
-    if study.mode == "teach":  # the teach mode's own page, same platform handling
-        return templates.TemplateResponse(
-            request=request, name="teach.html",
-            context={"study": study, "config": teach_page_config(request.app.state.teach_runtime, platform, ids),
-                     "instructions": study.instructions_text(), "platform": platform},
-        )
-    config = {
-        "platform": platform,
-        "ids": ids,
-        "study": rs.public,
-        "n_actions": rs.n_actions,
-    }
+    page = request.app.state.mode.page  # the mode's own page (app.modes), the same platform handling
+    config = {"platform": platform, "ids": ids, **page.config(rs, request.app.state.runtime)}
     return templates.TemplateResponse(
-        request=request, name="study.html",
+        request=request, name=page.template,
         context={"study": study, "config": config, "instructions": study.instructions_text(),
                  "platform": platform},
     )

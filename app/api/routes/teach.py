@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from app.api.asgi import read_body, replay_receive, send_json, token_and_content_type
-from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, RunningStudyDep, require_admin, templates
+from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, RunningStudyDep, require_admin
 from app.api.schemas import CompleteOut, TeachAnswerIn, TeachStateOut
 from app.core.db import SessionDep
 from app.core.outputs import TEACH_REPORT_SUBDIR, latest_output_dir
@@ -40,8 +40,8 @@ class TeachRoute(APIRoute):
 
     async def handle(self, scope, receive, send) -> None:
         app = scope["app"]
-        rt = getattr(app.state, "teach_runtime", None)
-        writer = sqlite_teach_writer(app.state.engine) if rt is not None else None
+        rt = app.state.runtime  # app.modes.teach's runtime: this router is mounted in teach studies only
+        writer = sqlite_teach_writer(app.state.engine)
         if (self.name, scope["method"]) != ("answer", "POST") or writer is None:
             return await super().handle(scope, receive, send)
         token, content_type = token_and_content_type(scope)
@@ -63,10 +63,8 @@ router = APIRouter(prefix="/api/teach", tags=["teach"], route_class=TeachRoute)
 
 
 async def get_teach_runtime(request: Request) -> TeachRuntime:
-    runtime = getattr(request.app.state, "teach_runtime", None)
-    if runtime is None:
-        raise HTTPException(status_code=404, detail="this study is not in the teach mode")
-    return runtime
+    """The running teach study's runtime (app.modes.teach mounts these routers in teach studies only)."""
+    return request.app.state.runtime
 
 
 TeachRuntimeDep = Annotated[TeachRuntime, Depends(get_teach_runtime)]
@@ -77,13 +75,13 @@ def _conflict(e: Exception) -> HTTPException:
     return HTTPException(status_code=409, detail=str(e))
 
 
-@router.post("/session", response_model=TeachStateOut, responses={401: {}, 404: {}})
+@router.post("/session", response_model=TeachStateOut, responses={401: {}})
 def begin(who: CurrentParticipantDep, db: SessionDep, rt: TeachRuntimeDep) -> dict:
     """Create the participant's learner (once; again returns the same one) and show the first move."""
     return service.begin(db, rt, who)
 
 
-@router.get("/session", response_model=TeachStateOut, responses={401: {}, 404: {}, 409: {}})
+@router.get("/session", response_model=TeachStateOut, responses={401: {}, 409: {}})
 def read(who: CurrentParticipantDep, db: SessionDep, rt: TeachRuntimeDep) -> dict:
     """The move to answer now, progress and the returns so far (a reload resumes here)."""
     try:
@@ -93,7 +91,7 @@ def read(who: CurrentParticipantDep, db: SessionDep, rt: TeachRuntimeDep) -> dic
 
 
 @router.post("/answer", response_model=None,
-             responses={200: {"model": TeachStateOut}, 401: {}, 404: {}, 409: {}, 422: {}})
+             responses={200: {"model": TeachStateOut}, 401: {}, 409: {}, 422: {}})
 async def answer(body: TeachAnswerIn, db: SessionDep, rs: RunningStudyDep, rt: TeachRuntimeDep,
                  x_session_token: SessionToken = None) -> JSONResponse:
     """Answer the current move: 200 only once the answer is committed. 409 for another step.
@@ -140,7 +138,7 @@ def _answer(db, rs, rt: TeachRuntime, token: str | None, body: TeachAnswerIn) ->
         raise HTTPException(status_code=422, detail=str(e)) from None
 
 
-@router.post("/complete", response_model=CompleteOut, responses={401: {}, 404: {}, 409: {}})
+@router.post("/complete", response_model=CompleteOut, responses={401: {}, 409: {}})
 def complete(who: CurrentParticipantDep, db: SessionDep, rt: TeachRuntimeDep) -> dict:
     """409 until every taught episode is answered; then the completion code and how to submit."""
     try:
@@ -168,10 +166,8 @@ def latest_report_file(request: Request, name: str) -> FileResponse:
     return FileResponse(directory / name)
 
 
-def teach_panel(request: Request, include_debug: bool) -> dict | None:
-    """What templates/admin/_teach.html shows; None when the study is not in the teach mode."""
-    if getattr(request.app.state, "teach_runtime", None) is None:
-        return None
+def teach_panel(request: Request, include_debug: bool) -> dict:
+    """What templates/admin/_teach.html shows: every session's returns and the latest teach report."""
     with request.app.state.sessionmaker() as db:
         rows = service.dashboard_sessions(db, include_debug)
     # the sparklines are built from numbers only (app.services.teach.returns_sparkline)
@@ -187,5 +183,3 @@ def teach_panel(request: Request, include_debug: bool) -> dict | None:
                            "files": [(name, f"/admin/teach/report/{name}") for name in REPORT_FILES]}
     return panel
 
-
-templates.env.globals["teach_panel"] = teach_panel

@@ -1,0 +1,150 @@
+"""One record per study mode (app.modes): a study serves its own mode's page, endpoints, panel
+and completion rule, and another mode's endpoints answer 404."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select
+
+from app.api.deps import TEMPLATES_DIR, templates
+from app.models import Label, Participant, PlaybackFailure, TeachSession
+from app.modes import MODES
+from pipeline.study import load_study
+from tests.app.utils.participants import admin_headers, start_participant
+
+ROOT = Path(__file__).resolve().parents[2]
+#: every label-mode participant endpoint, as (method, path, body)
+LABELLING = [("PUT", "/api/labels/0/0", {"label": "good", "response_ms": 800}),
+             ("GET", "/api/comprehension", None), ("POST", "/api/comprehension", {"choice": 0}),
+             ("POST", "/api/playback-failures", {"clip": 0, "step": 0, "reason": "error"}),
+             ("POST", "/api/complete", None)]
+TEACHING = [("POST", "/api/teach/session", None), ("GET", "/api/teach/session", None),
+            ("POST", "/api/teach/answer", {"episode": 0, "step": 0, "answer": "good", "response_ms": 800}),
+            ("POST", "/api/teach/complete", None)]
+
+
+@pytest.fixture
+def served(request, database_url):
+    """The test client named by the test's parameter ("client": the label study, "teach_client")."""
+    return request.getfixturevalue(request.param)
+
+
+def count(db, model) -> int:
+    return db.execute(select(func.count()).select_from(model)).scalar_one()
+
+
+def other_mode_detail(mode: str, path: str, owner: str) -> str:
+    return f"this study is in the {mode} mode; {path} is the {owner} mode's"
+
+
+def test_a_teach_study_gives_no_completion_code_for_labels(teach_client, db):
+    """The defect this fixes: in a teach study, a label PUT for every move and then POST
+    /api/complete gave a completion code with 0 teach answers."""
+    rs = teach_client.app.state.running_study
+    session = start_participant(teach_client)
+    assert len(rs.actions) == 12
+    for clip, step in rs.actions:
+        r = teach_client.put(f"/api/labels/{clip}/{step}", json={"label": "good", "response_ms": 800},
+                             headers=session["headers"])
+        assert r.status_code == 404
+        assert r.json()["detail"] == other_mode_detail("teach", f"/api/labels/{clip}/{step}", "label")
+    r = teach_client.post("/api/complete", headers=session["headers"])
+    assert r.status_code == 404 and r.json()["detail"] == other_mode_detail("teach", "/api/complete", "label")
+    # the teach mode's own completion rule: every taught move answered, and none is
+    r = teach_client.post("/api/teach/complete", headers=session["headers"])
+    assert r.status_code == 409 and "answer them all first" in r.json()["detail"]
+    assert count(db, Label) == 0
+    participant = db.execute(select(Participant)).scalar_one()
+    assert participant.completion_code is None and participant.status == "started"
+
+
+@pytest.mark.parametrize(("method", "path", "body"), LABELLING)
+def test_a_teach_study_has_no_labelling_endpoint(teach_client, db, method, path, body):
+    session = start_participant(teach_client)
+    r = teach_client.request(method, path, json=body, headers=session["headers"])
+    assert r.status_code == 404 and r.json()["detail"] == other_mode_detail("teach", path, "label")
+    assert count(db, Label) + count(db, PlaybackFailure) == 0
+
+
+@pytest.mark.parametrize(("method", "path", "body"), TEACHING)
+def test_a_label_study_has_no_teach_endpoint(client, db, method, path, body):
+    session = start_participant(client)
+    r = client.request(method, path, json=body, headers=session["headers"])
+    assert r.status_code == 404 and r.json()["detail"] == other_mode_detail("label", path, "teach")
+    assert count(db, TeachSession) == 0
+    assert db.execute(select(Participant.completion_code)).scalar_one() is None
+
+
+def test_each_mode_s_admin_endpoints_are_its_own(client):
+    """The teach report's files and the labels' replay are admin endpoints of their modes."""
+    r = client.get("/admin/teach/report/report.md", headers=admin_headers())
+    assert r.status_code == 404 and r.json()["detail"] == other_mode_detail("label", "/admin/teach/report/report.md",
+                                                                           "teach")
+    assert client.get("/admin/replay/status", headers=admin_headers()).status_code == 200
+
+
+def test_a_teach_study_has_no_replay_of_labels(teach_client):
+    r = teach_client.post("/admin/replay", headers=admin_headers())
+    assert r.status_code == 404 and r.json()["detail"] == other_mode_detail("teach", "/admin/replay", "label")
+
+
+def test_an_unknown_path_is_a_plain_404(client):
+    r = client.get("/api/nothing-here")
+    assert r.status_code == 404 and r.json() == {"detail": "Not Found"}
+
+
+@pytest.mark.parametrize("served", ["client", "teach_client"], indirect=True)
+def test_the_schema_lists_the_mode_s_own_endpoints_only(served):
+    mode = served.app.state.mode
+    paths = served.app.openapi()["paths"]
+    assert "post" in paths[mode.completion_path]
+    for other in MODES.values():
+        own = {route.path for router in other.routers for route in router.routes if route.include_in_schema}
+        assert own <= set(paths) if other is mode else not own & set(paths)
+
+
+@pytest.mark.parametrize(("served", "shown", "absent"), [
+    ("client", "CLEAR replay of the labels", "Teach mode: every learner"),
+    ("teach_client", "Teach mode: every learner", "CLEAR replay of the labels"),
+], indirect=["served"])
+def test_the_dashboard_shows_the_mode_s_own_panel(served, shown, absent):
+    page = served.get("/admin", headers=admin_headers())
+    assert page.status_code == 200 and shown in page.text and absent not in page.text
+
+
+@pytest.mark.parametrize(("served", "template", "script"), [
+    ("client", "study.html", "/static/study.js"),
+    ("teach_client", "teach.html", "/static/teach.js"),
+], indirect=["served"])
+def test_the_study_page_is_the_mode_s(served, template, script):
+    assert served.app.state.mode.page.template == template
+    page = served.get("/study?pid=P1")
+    assert page.status_code == 200 and script in page.text
+
+
+def test_no_route_module_puts_a_panel_in_the_templates_globals():
+    import app.main  # noqa: F401 - imports every route module
+
+    jinja_defaults = {"range", "dict", "lipsum", "cycler", "joiner", "namespace"}
+    assert set(templates.env.globals) - jinja_defaults <= {"url_for"}
+
+
+@pytest.mark.parametrize("name", list(MODES))
+def test_each_mode_record_is_whole(name):
+    mode = MODES[name]
+    assert mode.name == name and load_study(mode.example_study).mode == name
+    assert (TEMPLATES_DIR / mode.page.template).is_file() and (TEMPLATES_DIR / mode.panel.template).is_file()
+    completions = [route for router in mode.routers for route in router.routes
+                   if route.path == mode.completion_path and "POST" in route.methods]
+    assert len(completions) == 1 and mode.completion_rule
+    others = {route.path for other in MODES.values() if other is not mode for router in other.routers
+              for route in router.routes}
+    assert not others & {route.path for router in mode.routers for route in router.routes}
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "pipeline" / "studies").glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_study_loads_and_has_a_registered_mode(path):
+    study = load_study(path)
+    assert study.mode in MODES
