@@ -131,7 +131,7 @@ class TeachRuntime:
 
 
 def teach_page_config(rt: TeachRuntime) -> dict:
-    """The teach page's own part of its script's config (the platform and its IDs are the route's)."""
+    """The teach page's own part of its script's config (the platform record's page_identity is the route's)."""
     plan = rt.plan
     return {"study_id": rt.rs.study.id, "taught_episodes": plan.taught, "steps_per_episode": plan.task.n_steps,
             "allow_no_answer": rt.settings.allow_no_answer}

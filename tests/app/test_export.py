@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from app.export import (
+from app.services.export import (
     LABEL_FIELDS, PLAYBACK_FAILURE_FIELDS, export_label_rows, export_participant_rows, export_playback_failures,
 )
 from pipeline.study import load_study
@@ -74,10 +74,10 @@ def test_download_endpoints(client):
 
 
 def test_abandoned_status_is_computed_from_inactivity(client, db):
-    from datetime import datetime, timedelta, timezone
+    from datetime import UTC, datetime, timedelta
 
     start_participant(client)
-    later = datetime.now(timezone.utc) + timedelta(minutes=31)
+    later = datetime.now(UTC) + timedelta(minutes=31)
     assert export_participant_rows(db, now=later)[0]["status"] == "abandoned"
     assert export_participant_rows(db)[0]["status"] == "started"
 
@@ -98,7 +98,7 @@ def test_raw_ids_that_a_spreadsheet_would_run_are_escaped_in_csv(client, worker)
 
 
 def test_csv_cells_leave_numbers_and_plain_text_alone():
-    from app.export import csv_cell
+    from app.services.export import csv_cell
 
     assert [csv_cell(v) for v in (-3, 2.5, "good", "a=b", True, None)] == [-3, 2.5, "good", "a=b", "true", None]
 

@@ -29,7 +29,7 @@ from app.modes import MODES
 from app.modes.base import StudyMode
 from app.study_media import write_placeholder_media
 from pipeline.study import load_study
-from tests.pg import free_port
+from app.throwaway_postgres import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 CLEAR_STUDY = Path(sys.executable).with_name("clear-study")

@@ -21,8 +21,8 @@ import pytest
 from playwright.sync_api import expect, sync_playwright
 
 from pipeline.study import load_study
-from tests.live_server import LiveServer
-from tests.pg import free_port
+from app.live_server import LiveServer
+from app.throwaway_postgres import free_port
 
 pytestmark = pytest.mark.browser
 
@@ -36,7 +36,7 @@ class SubmitCapture(BaseHTTPRequestHandler):
 
     received: list[tuple[str, dict]] = []
 
-    def do_POST(self):  # noqa: N802 - http.server's naming
+    def do_POST(self):  # http.server's naming
         length = int(self.headers.get("Content-Length", 0))
         form = parse_qs(self.rfile.read(length).decode())
         SubmitCapture.received.append((self.path, {k: v[0] for k, v in form.items()}))
