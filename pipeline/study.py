@@ -44,8 +44,10 @@ Outcome = Literal["completed", "screened_out", "failed_checks"]
 #: The per-participant quality flags of :mod:`pipeline.quality`.
 FlagName = Literal["speeding", "straightlining", "failed_catch", "comprehension", "time_on_task", "low_agreement"]
 CODE_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+#: the study modes (app.modes has one record per name)
+ModeName = Literal["label", "teach"]
 #: the mode of a study whose TOML names none: the paper's labelling study
-DEFAULT_MODE = "label"
+DEFAULT_MODE: ModeName = "label"
 
 
 class StudyPath(_Frozen):
@@ -248,7 +250,7 @@ class StudyDefinition(_Frozen):
     checks: StudyChecks = StudyChecks()
     platforms: StudyPlatforms = StudyPlatforms()
     camera: StudyCamera = StudyCamera()
-    mode: Literal["label", "teach"] = Field(
+    mode: ModeName = Field(
         default=DEFAULT_MODE, description="label: participants label the clips; teach: they teach a learner live")
     teach: TeachSettings | None = Field(default=None, description="the teach mode's settings (mode = 'teach')")
 

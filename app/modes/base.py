@@ -15,6 +15,7 @@ from typing import Any, Protocol
 
 from fastapi import APIRouter, Request
 
+from app.modes.crowd import CrowdOptions
 from app.services.study import RunningStudy
 from pipeline.study import StudyDefinition
 
@@ -22,10 +23,15 @@ from pipeline.study import StudyDefinition
 class Assets(Protocol):
     """What a mode renders besides the clips (the teach mode's move atlas): a directory of files."""
 
-    directory: Path
-    manifest: dict
-    #: True iff this call rendered it
-    fresh: bool
+    @property
+    def directory(self) -> Path: ...
+
+    @property
+    def manifest(self) -> dict: ...
+
+    @property
+    def fresh(self) -> bool:
+        """True iff this call rendered it."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +95,9 @@ class StudyMode:
     panel: Panel
     #: the shipped study TOML of this mode (the manual's HTTP API reference is built from it)
     example_study: Path
+    #: ``crowd(options, study)``: the synthetic crowd ``simulate-crowd`` sends through a running
+    #: server (app.modes.crowd.send_crowd); returns the line it prints
+    crowd: Callable[[CrowdOptions, StudyDefinition], str]
     #: what is rendered besides the clips, or None
     render: RenderStep | None = None
     #: ``runtime(rs, assets)``: the state the mode's endpoints share in a server process, or None

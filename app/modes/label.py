@@ -9,13 +9,55 @@ from __future__ import annotations
 
 from app.api.routes import checks, labels, replay, sessions
 from app.modes.base import Page, Panel, StudyMode
+from app.modes.crowd import CrowdOptions, send_crowd
 from app.services.study import RunningStudy
-from pipeline.study import default_study_path
+from pipeline.study import StudyDefinition, default_study_path
 
 
 def page_config(rs: RunningStudy, _runtime: None) -> dict:
     """The labelling page's own config: contract B's public study and the number of moves to label."""
     return {"study": rs.public, "n_actions": rs.n_actions}
+
+
+def run_crowd(options: CrowdOptions, study: StudyDefinition) -> str:
+    """Synthetic participants label every move of their clip order (pipeline.crowd's noise model;
+    practice and catch moves answered as told) and complete; the summary line."""
+    import numpy as np
+
+    from pipeline.crowd import draw_crowd
+
+    crowd = draw_crowd(study, options.participants, options.accuracy, options.seed)
+    index = {(la.clip, la.step): j for j, la in enumerate(study.labelled_actions())}
+    # practice and catch moves: the simulated crowd is attentive (it answers them as told)
+    checks = {(la.clip, la.step): la.expected_label for la in study.shown_actions() if la.role != "main"}
+    comprehension = study.checks.comprehension
+
+    def answers(i: int):
+        def answer(clip: int, step: int) -> tuple[str, int]:
+            if (clip, step) in checks:
+                return checks[(clip, step)], int(np.median(crowd.response_ms[i]))
+            j = index[(clip, step)]
+            return ("good" if crowd.good[i, j] else "bad"), int(crowd.response_ms[i, j])
+        return answer
+
+    def same_clips(info: dict) -> None:
+        server_steps = {int(c["index"]): len(c.get("steps", [])) for c in info.get("clips", [])}
+        ours = {clip: len(path.cells) - 1 for clip, path in enumerate(study.paths)}
+        if server_steps != ours:
+            raise ValueError(f"the server's clips {server_steps} differ from study {study.id!r}'s {ours}")
+
+    runs = send_crowd(options, study, check=same_clips, answers=answers,
+                      comprehension=comprehension.correct if comprehension is not None else None)
+    sent = np.zeros(crowd.good.shape, dtype=bool)
+    for r in runs:
+        for key in r.acknowledged.keys() & index.keys():
+            sent[r.index, index[key]] = True
+    agree = crowd.good == crowd.oracle_good[None, :]
+    m = crowd.model
+    return (f"simulate-crowd: {options.participants} participants completed, {int(sent.sum())} labels sent to "
+            f"{options.url}; realised accuracy {agree[sent].mean():.4f} against the true-goal oracle (target "
+            f"{options.accuracy}; model: told-goal fraction {m.told_fraction:.3f}, flip probability "
+            f"{m.flip_probability:.3f})")
 
 
 LABEL = StudyMode(
@@ -27,4 +69,5 @@ LABEL = StudyMode(
                     "(or the comprehension check screened the participant out)",
     panel=Panel(template="admin/_replay.html", build=replay.replay_panel),
     example_study=default_study_path(),
+    crowd=run_crowd,
 )

@@ -8,14 +8,53 @@ runtime holds the study's plan and the learners in memory (app.services.teach).
 from __future__ import annotations
 
 from app.api.routes import teach
-from app.modes.base import Page, Panel, RenderStep, StudyMode
-from app.rendering.atlas import MoveAtlas, ensure_atlas, find_atlas, write_placeholder_atlas
+from app.modes.base import Assets, Page, Panel, RenderStep, StudyMode
+from app.modes.crowd import CrowdOptions, send_crowd
+from app.rendering.atlas import ensure_atlas, find_atlas, write_placeholder_atlas
 from app.services.teach import TeachRuntime, teach_page_config
-from pipeline.study import default_study_path
+from pipeline.study import StudyDefinition, default_study_path
 
 
-def atlas_summary(atlas: MoveAtlas) -> str:
+def atlas_summary(atlas: Assets) -> str:
+    """A move atlas's size, for ``render``'s output."""
     return f"{len(atlas.manifest['cells'])} cells x {len(atlas.manifest['actions'])} moves"
+
+
+def run_crowd(options: CrowdOptions, study: StudyDefinition) -> str:
+    """Synthetic participants each teach their own learner to the end (pipeline.teach_crowd,
+    the same noise model as the label mode's crowd); the summary line."""
+    from pipeline.crowd import crowd_model
+    from pipeline.teach import plan_for
+    from pipeline.teach_crowd import TeachingParticipant
+    from pipeline.teacher import true_feedback
+
+    if options.participants < 1:
+        raise ValueError(f"--participants must be at least 1, got {options.participants}")
+    if study.teach is None:  # pipeline.study gives every teach-mode study its [teach] settings
+        raise ValueError(f"study {study.id!r} is not in the teach mode")
+    model = crowd_model(study, options.accuracy)
+    task = plan_for(study.teach, study.grid_size, study.start, study.goal, study.distractor,
+                    study.steps_per_episode).task
+    truth = true_feedback(task)
+    crowd = [TeachingParticipant(model, task, study.objects_cell(study.told_goal), options.seed, i)
+             for i in range(options.participants)]
+    answered = [0] * options.participants
+    agreeing = [0] * options.participants
+
+    def teach_answers(i: int):
+        def answer(move: dict) -> tuple[str, int]:
+            text, ms = crowd[i].answer(move["state"], move["action"])
+            answered[i] += 1
+            agreeing[i] += (text == "good") == (truth[task.state_index(tuple(move["state"])), move["action"]] == 1)
+            return text, ms
+        return answer
+
+    send_crowd(options, study, teach_answers=teach_answers)
+    total = sum(answered)
+    return (f"simulate-crowd: {options.participants} participants taught their learners to the end, {total} "
+            f"answers sent to {options.url}; realised accuracy {sum(agreeing) / total:.4f} against the true-goal "
+            f"oracle (target {options.accuracy}; model: told-goal fraction {model.told_fraction:.3f}, flip "
+            f"probability {model.flip_probability:.3f})")
 
 
 TEACH = StudyMode(
@@ -29,4 +68,5 @@ TEACH = StudyMode(
     render=RenderStep(name="move atlas", url="/atlas", ensure=ensure_atlas, find=find_atlas,
                       placeholder=write_placeholder_atlas, summary=atlas_summary),
     runtime=TeachRuntime,
+    crowd=run_crowd,
 )

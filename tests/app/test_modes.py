@@ -3,6 +3,7 @@ and completion rule, and another mode's endpoints answer 404."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,8 @@ from pipeline.study import load_study
 from tests.app.utils.participants import admin_headers, start_participant
 
 ROOT = Path(__file__).resolve().parents[2]
+#: the before-stop check: a mode named in a comparison of the study's mode string
+MODE_STRING_TEST = re.compile(r"""mode\s*[!=]=\s*["'](teach|label|compare)["']""")
 #: every label-mode participant endpoint, as (method, path, body)
 LABELLING = [("PUT", "/api/labels/0/0", {"label": "good", "response_ms": 800}),
              ("GET", "/api/comprehension", None), ("POST", "/api/comprehension", {"choice": 0}),
@@ -148,3 +151,19 @@ def test_each_mode_record_is_whole(name):
 def test_every_shipped_study_loads_and_has_a_registered_mode(path):
     study = load_study(path)
     assert study.mode in MODES
+
+
+def test_the_mode_string_is_compared_in_one_place_only():
+    """Code asks the mode's record (app.modes); only the study TOML's validation names a mode."""
+    found = [f"{path.relative_to(ROOT)}:{n}" for top in ("app", "pipeline") for path in sorted((ROOT / top).rglob("*.py"))
+             for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1)
+             if MODE_STRING_TEST.search(line)]
+    assert len(found) <= 1 and all(place.startswith("pipeline/study.py:") for place in found), found
+
+
+def test_simulate_crowd_refuses_a_study_of_another_mode(capsys):
+    from app.cli import main
+
+    assert main(["simulate-crowd", "--study", str(MODES["teach"].example_study), "--url", "http://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is in the teach mode; pass --mode teach" in err

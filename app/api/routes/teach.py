@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import json
 from pathlib import Path
@@ -171,7 +171,7 @@ def teach_panel(request: Request, include_debug: bool) -> dict:
     with request.app.state.sessionmaker() as db:
         rows = service.dashboard_sessions(db, include_debug)
     # the sparklines are built from numbers only (app.services.teach.returns_sparkline)
-    panel = {"sessions": [{**row, "svg": Markup(row["svg"])} for row in rows], "latest": None}
+    panel: dict[str, Any] = {"sessions": [{**row, "svg": Markup(row["svg"])} for row in rows], "latest": None}
     directory = _latest_report(request)
     if directory is not None:
         try:
