@@ -110,6 +110,8 @@ def _response(outcome: tuple[int, dict]) -> JSONResponse:
 
 
 router = APIRouter(prefix="/api", tags=["sessions"], route_class=SessionRoute)
+#: the label mode's own session endpoints (app.modes.label mounts them): its completion and the clips' failures
+label_router = APIRouter(prefix="/api", tags=["sessions"], route_class=SessionRoute)
 
 
 @router.post("/sessions", status_code=201, response_model=SessionStarted,
@@ -130,7 +132,7 @@ async def read_session(request: Request, x_session_token: SessionTokenHeader = N
     return _response(await progress(state.stores.sessions, state.running_study, x_session_token))
 
 
-@router.post("/complete", response_model=CompleteOut, responses={401: {}, 409: {}})
+@label_router.post("/complete", response_model=CompleteOut, responses={401: {}, 409: {}})
 async def complete(request: Request, x_session_token: SessionTokenHeader = None) -> JSONResponse:
     """409 until every action has a committed label; then the completion code and how to submit."""
     state = request.app.state
@@ -146,7 +148,7 @@ def submitted(who: CurrentParticipantDep, db: SessionDep) -> dict:
         raise HTTPException(status_code=409, detail=str(e)) from None
 
 
-@router.post("/playback-failures", status_code=201, response_model=PlaybackFailureOut,
+@label_router.post("/playback-failures", status_code=201, response_model=PlaybackFailureOut,
              responses={200: {"description": "already recorded", "model": PlaybackFailureOut}, 401: {}, 404: {}})
 def playback_failure(body: PlaybackFailureIn, who: CurrentParticipantDep, db: SessionDep, rs: RunningStudyDep,
                      response: Response) -> dict:

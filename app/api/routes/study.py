@@ -12,7 +12,6 @@ from app.api.deps import RunningStudyDep, templates
 from app.core.db import SessionDep
 from app.platforms import ENTRY_PARAMS, entry_of_query
 from app.services.participants import PREVIEW_ASSIGNMENT, has_taken_part
-from app.services.teach import teach_page_config
 
 router = APIRouter(tags=["study"])
 
@@ -63,20 +62,10 @@ def study_page(
     if record.person(ids) and has_taken_part(db, rs, platform, ids):  # only a named person can have taken part
         return templates.TemplateResponse(request=request, name="already_taken_part.html",
                                           context={"study": study, "advice": record.already_taken_part})
-    if study.mode == "teach":  # the teach mode's own page, same platform handling
-        return templates.TemplateResponse(
-            request=request, name="teach.html",
-            context={"study": study,
-                     "config": teach_page_config(request.app.state.teach_runtime, record.page_identity(ids)),
-                     "instructions": study.instructions_text(), "platform": platform},
-        )
-    config = {
-        **record.page_identity(ids),
-        "study": rs.public,
-        "n_actions": rs.n_actions,
-    }
+    page = request.app.state.mode.page  # the mode's own page (app.modes), the same platform handling
+    config = {**record.page_identity(ids), **page.config(rs, request.app.state.runtime)}
     return templates.TemplateResponse(
-        request=request, name="study.html",
+        request=request, name=page.template,
         context={"study": study, "config": config, "instructions": study.instructions_text(),
                  "platform": platform},
     )
