@@ -10,6 +10,7 @@ import argparse
 import importlib
 import importlib.util
 import sys
+from typing import NoReturn
 
 #: subcommand -> module under app.commands. Only modules that exist are offered.
 COMMANDS: dict[str, str] = {
@@ -33,7 +34,7 @@ class UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line instead of usage + error
+    def error(self, message: str) -> NoReturn:  # one line instead of usage + error
         raise UsageError(f"{self.prog}: {message}")
 
 

@@ -116,8 +116,10 @@ class KeepAliveClient:
     async def _exchange(self, message: bytes) -> Response:
         if self._writer is None:
             self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
-        self._writer.write(message)
-        head = await self._reader.readuntil(b"\r\n\r\n")
+        reader, writer = self._reader, self._writer
+        assert reader is not None  # opened with the writer
+        writer.write(message)
+        head = await reader.readuntil(b"\r\n\r\n")
         status_line, *header_lines = head[:-4].decode("latin-1").split("\r\n")
         status = int(status_line.split(" ", 2)[1])
         length, chunked, close = 0, False, False
@@ -132,11 +134,11 @@ class KeepAliveClient:
                 close = value == "close"
         if chunked:
             content = b""
-            while size := int((await self._reader.readuntil(b"\r\n")).split(b";")[0], 16):
-                content += (await self._reader.readexactly(size + 2))[:-2]
-            await self._reader.readuntil(b"\r\n")
+            while size := int((await reader.readuntil(b"\r\n")).split(b";")[0], 16):
+                content += (await reader.readexactly(size + 2))[:-2]
+            await reader.readuntil(b"\r\n")
         else:
-            content = await self._reader.readexactly(length)
+            content = await reader.readexactly(length)
         if close:
             self.close()
         return Response(status, content)
@@ -293,6 +295,7 @@ async def _start(client: httpx.AsyncClient | KeepAliveClient, run: SessionRun, b
     response = await _request(client, run, "session", "POST", "/api/sessions", json=body, retry_until=retry_until)
     if _refused(run, "POST /api/sessions", response):
         return None
+    assert response is not None  # _refused is True for None
     session = response.json()
     run.participant, run.token = session["participant"], session["token"]
     return session
@@ -359,6 +362,7 @@ async def take_session(client: httpx.AsyncClient | KeepAliveClient, worker_id: s
     response = await _request(client, run, "complete", "POST", "/api/complete",
                               headers={"X-Session-Token": run.token}, retry_until=retry_until)
     if not _refused(run, "POST /api/complete", response):
+        assert response is not None  # _refused is True for None
         run.completed = True
         run.completion_code = response.json().get("completion_code")
     return run
@@ -483,10 +487,10 @@ async def run_crowd(base_url: str, n_participants: int, *, concurrency: int, see
     n_clients = -(-concurrency // CONNECTIONS_PER_CLIENT)
     limits = httpx.Limits(max_connections=CONNECTIONS_PER_CLIENT, max_keepalive_connections=CONNECTIONS_PER_CLIENT)
     async with contextlib.AsyncExitStack() as stack:
-        clients = [await stack.enter_async_context(httpx.AsyncClient(base_url=base_url, limits=limits,
-                                                                     timeout=timeout_s, transport=transport))
-                   for _ in range(n_clients)]
-        await asyncio.gather(*(participant_loop(clients[k % n_clients], k) for k in range(concurrency)))
+        pooled = [await stack.enter_async_context(httpx.AsyncClient(base_url=base_url, limits=limits,
+                                                                    timeout=timeout_s, transport=transport))
+                  for _ in range(n_clients)]
+        await asyncio.gather(*(participant_loop(pooled[k % n_clients], k) for k in range(concurrency)))
     return runs
 
 
@@ -519,6 +523,8 @@ def verify_acknowledged(database_url: str, runs: list[SessionRun]) -> Verificati
         stored[(pseudonym, clip, step)].append(label)
     missing, different, n = [], [], 0
     for run in runs:
+        if run.participant is None:  # no session: nothing acknowledged
+            continue
         for (clip, step), label in run.acknowledged.items():
             n += 1
             key = (run.participant, clip, step)

@@ -60,7 +60,8 @@ class BatchedMultinomialNB:
     @property
     def trained_(self) -> np.ndarray:
         """``(R,)`` bool: whether each model has received at least one sample of positive weight."""
-        return self.class_count_.sum(axis=1) > 0
+        trained: np.ndarray = self.class_count_.sum(axis=1) > 0
+        return trained
 
     def update_log_probs(self) -> None:
         """Recompute the log probabilities from the counts (after changing the counts in place)."""
@@ -70,7 +71,7 @@ class BatchedMultinomialNB:
         with np.errstate(divide="ignore", invalid="ignore"):
             fitted = np.log(self.class_count_) - np.log(self.class_count_.sum(axis=1, keepdims=True))
         self.class_log_prior_ = np.where(self._fit_prior, fitted, -np.log(self.n_classes))
-        self._by_feature = None  # built on first use by joint_log_likelihood_sparse
+        self._by_feature: np.ndarray | None = None  # built on first use by joint_log_likelihood_sparse
 
     @property
     def _feature_log_prob_by_feature(self) -> np.ndarray:
@@ -141,7 +142,8 @@ class BatchedMultinomialNB:
     def joint_log_likelihood(self, X: np.ndarray) -> np.ndarray:
         """``(R, n, K)`` log P(x, k) up to a constant; ``X`` ``(n, F)`` or ``(R, n, F)``."""
         X = self._batched(np.asarray(X, dtype=np.float64), 2)
-        return X @ self.feature_log_prob_.transpose(0, 2, 1) + self.class_log_prior_[:, None, :]
+        jll: np.ndarray = X @ self.feature_log_prob_.transpose(0, 2, 1) + self.class_log_prior_[:, None, :]
+        return jll
 
     def joint_log_likelihood_sparse(self, feature_index: np.ndarray,
                                     feature_value: np.ndarray) -> np.ndarray:
@@ -150,7 +152,8 @@ class BatchedMultinomialNB:
         r = feature_index.shape[0]
         rows = (np.arange(r)[:, None, None] * self.n_features + feature_index)
         gathered = self._feature_log_prob_by_feature.reshape(-1, self.n_classes)[rows]
-        return (gathered * feature_value[..., None]).sum(axis=2) + self.class_log_prior_[:, None, :]
+        jll: np.ndarray = (gathered * feature_value[..., None]).sum(axis=2) + self.class_log_prior_[:, None, :]
+        return jll
 
     @staticmethod
     def log_proba_from_jll(jll: np.ndarray) -> np.ndarray:
@@ -159,7 +162,8 @@ class BatchedMultinomialNB:
         top = np.where(np.isfinite(top), top, 0.0)
         with np.errstate(divide="ignore"):
             log_evidence = np.log(np.exp(jll - top).sum(axis=-1, keepdims=True)) + top
-        return jll - log_evidence
+        log_proba: np.ndarray = jll - log_evidence
+        return log_proba
 
     def predict_log_proba(self, X: np.ndarray) -> np.ndarray:
         """``(R, n, K)`` log class probabilities; columns follow ``classes_``."""
@@ -167,7 +171,8 @@ class BatchedMultinomialNB:
 
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """``(R, n, K)`` class probabilities; columns follow ``classes_``."""
-        return np.exp(self.predict_log_proba(X))
+        proba: np.ndarray = np.exp(self.predict_log_proba(X))
+        return proba
 
     def to_sklearn(self, r: int) -> MultinomialNB:
         """Model ``r`` as a fitted sklearn ``MultinomialNB`` (same counts, same predictions)."""

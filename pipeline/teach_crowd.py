@@ -22,22 +22,22 @@ import math
 import numpy as np
 
 from pipeline.crowd import RESPONSE_LOG_SIGMA, RESPONSE_MAX_MS, RESPONSE_MEDIAN_MS, RESPONSE_MIN_MS, CrowdModel
-from pipeline.task import ReachTask
+from pipeline.task import Cell, ReachTask
 from pipeline.teacher import oracle_feedback
 
 
 class TeachingParticipant:
     """One synthetic teacher on ``task``: ``answer(cell, action)`` -> ("good" | "bad", response_ms)."""
 
-    def __init__(self, model: CrowdModel, task: ReachTask, told_target, seed: int, index: int) -> None:
+    def __init__(self, model: CrowdModel, task: ReachTask, told_target: Cell, seed: int, index: int) -> None:
         self.model, self.task = model, task
         self._rng = np.random.default_rng([int(seed), int(index)])
         self.follows_told = bool(self._rng.random() < model.told_fraction)
-        self.target = tuple(told_target) if self.follows_told else task.goal_cell
+        self.target: Cell = (told_target[0], told_target[1]) if self.follows_told else task.goal_cell
         self._verdicts = oracle_feedback(task, self.target)
 
-    def answer(self, cell, action: int) -> tuple[str, int]:
-        good = self._verdicts[self.task.state_index(tuple(cell)), int(action)] == 1
+    def answer(self, cell: Cell, action: int) -> tuple[str, int]:
+        good = self._verdicts[self.task.state_index((cell[0], cell[1])), int(action)] == 1
         flip = self._rng.random() < self.model.flip_probability
         ms = math.exp(self._rng.normal(math.log(RESPONSE_MEDIAN_MS), RESPONSE_LOG_SIGMA))
         return ("good" if good != flip else "bad"), int(min(max(round(ms), RESPONSE_MIN_MS), RESPONSE_MAX_MS))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
@@ -12,7 +12,10 @@ from app.platforms import PLATFORMS
 PlatformId = Field(default=None, min_length=1, max_length=256)
 DAY_MS = 24 * 60 * 60 * 1000
 #: the names of app.platforms' registry, as the type of SessionCreate.platform
-PlatformName = Literal[tuple(PLATFORMS)]  # type: ignore[valid-type]
+if TYPE_CHECKING:
+    PlatformName = str  # the Literal is built at run time, from the registry
+else:
+    PlatformName = Literal[tuple(PLATFORMS)]
 
 
 def _required_ids_schema(schema: dict) -> None:

@@ -188,7 +188,9 @@ def _submit_origin(scope) -> str:
         check_submit_url(values[0], scope["app"].state.running_study.turk_submit_origins)
     except ValueError:
         return ""
-    scheme, host, port = url_origin(values[0])
+    origin = url_origin(values[0])
+    assert origin is not None  # check_submit_url accepted it
+    scheme, host, port = origin
     return f" {scheme}://{host}:{port}"
 
 
