@@ -173,6 +173,7 @@ class PostgresSessionStore:
                 if done != (code, status, outcome):
                     await conn.execute(_POSTGRES_FINISH, (*done, now, participant_id))
             code, status, outcome = done
+            assert code is not None  # completion_of gives one; a screened-out session got its own with its last answer
             return {"completion_code": code, "status": status, "outcome": outcome,
                     "submit": submit_instructions(rs, platform, raw_ids, code, outcome)}
 
@@ -321,7 +322,9 @@ class PostgresLabelWriter:
     def _next_group(self) -> list[LabelWrite]:
         """Up to MAX_GROUP queued writes, in arrival order, that one POSTGRES_SAVE_GROUP can take: each
         (token, clip, step) once, one study and one revision cap. The others stay queued, in their order."""
-        group, keys, rest = [], set(), []
+        group: list[LabelWrite] = []
+        rest: list[LabelWrite] = []
+        keys: set[tuple[str, int, int]] = set()
         shared = (self._queue[0].study_id, self._queue[0].max_revisions)
         while self._queue and len(group) < MAX_GROUP:
             write = self._queue.popleft()
@@ -435,9 +438,9 @@ def _postgres_params(group: list[LabelWrite]) -> dict:
             "now": utcnow()}
 
 
-def _settle(future: asyncio.Future, outcome) -> None:
+def _settle(future: asyncio.Future | None, outcome: object) -> None:
     """Resolve a request's future with a revision or refusal (its result) or an error (raised)."""
-    if future.done():  # the request was cancelled (client gone); its label is committed anyway
+    if future is None or future.done():  # the request was cancelled (client gone); its label is committed anyway
         return
     if isinstance(outcome, Exception) and not isinstance(outcome, REFUSALS):
         future.set_exception(outcome)

@@ -19,7 +19,7 @@ import sqlite3
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Generic, Protocol, TypeVar
 
 import anyio.to_thread
 from sqlalchemy import DateTime, Engine
@@ -62,6 +62,11 @@ SQLITE_LABELS = ("SELECT clip, step, label, response_ms, revision FROM labels WH
 _BUSY = object()
 
 
+def _processor(convert: Callable[[Any], Any] | None) -> Callable[[Any], Any]:
+    """A column type's bind or result processor (SQLAlchemy's None: the value as it is)."""
+    return convert if convert is not None else (lambda value: value)
+
+
 class SQLiteSessionStore:
     """start, progress and complete in plain SQL on a SQLite file (the SessionStore of base).
 
@@ -93,12 +98,12 @@ class SQLiteSessionStore:
         self._waiting_lock = threading.Lock()
         columns = Participant.__table__.c
         # values stored and read exactly as the ORM stores and reads them (the admin's and export's reads)
-        self._timestamp = columns.created_at.type.dialect_impl(engine.dialect).bind_processor(engine.dialect)
-        self._read_timestamp = columns.created_at.type.dialect_impl(engine.dialect).result_processor(
-            engine.dialect, None)
+        timestamp_type = columns.created_at.type.dialect_impl(engine.dialect)
+        self._timestamp = _processor(timestamp_type.bind_processor(engine.dialect))
+        self._read_timestamp = _processor(timestamp_type.result_processor(engine.dialect, None))
         json_type = columns.raw_ids.type.dialect_impl(engine.dialect)
-        self._dump_json = json_type.bind_processor(engine.dialect)
-        self._load_json = json_type.result_processor(engine.dialect, None)
+        self._dump_json = _processor(json_type.bind_processor(engine.dialect))
+        self._load_json = _processor(json_type.result_processor(engine.dialect, None))
 
     async def start(self, rs: RunningStudy, platform: str, ids: dict,
                     presented_token: str | None = None) -> tuple[dict, bool]:
@@ -117,9 +122,11 @@ class SQLiteSessionStore:
                 conn.execute(SQLITE_SET_TOKEN_AND_IDS, (request.token_hash, self._dump_json(resumed), participant_id))
             created = False
         else:
-            participant_id = conn.execute(SQLITE_INSERT_PARTICIPANT, (
+            inserted = conn.execute(SQLITE_INSERT_PARTICIPANT, (
                 rs.study.id, rs.digest, request.pseudonym, platform, request.token_hash,
                 self._dump_json(request.raw_ids), self._timestamp(utcnow()))).lastrowid
+            assert inserted is not None  # an INSERT's rowid
+            participant_id = inserted
             order, status = clip_order_text(rs, participant_id), "started"
             conn.execute(SQLITE_SET_ORDER, (order, participant_id))
             created = True
@@ -255,13 +262,24 @@ SQLITE_INSERT_EVENT = ("INSERT INTO label_events (participant_id, clip, step, la
                        "created_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
 
 
-class SQLiteLabelWriter:
-    """Group commit for SQLite: one thread owns one connection and saves queued labels together.
+class _Queued(Protocol):
+    """A write as the group commit queues it: the loop and future its request awaits."""
 
-    Each request's future gets its revision only after the COMMIT of the group that holds
-    its label has returned (acknowledged = committed). The token lookup and the status
-    check run in that same transaction, so a session submitted just before cannot write.
-    A group is one ``BEGIN IMMEDIATE`` ... ``COMMIT`` under this process's writer lock
+    loop: asyncio.AbstractEventLoop | None
+    future: asyncio.Future | None
+
+
+W = TypeVar("W", bound=_Queued)
+
+
+class GroupCommitWriter(Generic[W]):
+    """Group commit for SQLite: one thread owns one connection and saves queued writes together.
+
+    Each request's future gets its outcome only after the COMMIT of the group that holds
+    its write has returned (acknowledged = committed). A subclass's ``_save`` does one
+    write's work in the group's transaction (the token lookup and the status check
+    included, so a session submitted just before cannot write). A group is one
+    ``BEGIN IMMEDIATE`` ... ``COMMIT`` under this process's writer lock
     (app.core.db.write_lock), so it serialises with every other writer of the process.
 
     Why: on a 2-core machine a threadpool hop per label (and a commit per label) cost
@@ -274,8 +292,9 @@ class SQLiteLabelWriter:
         self._conn = open_sqlite_connection(engine)  # autocommit mode: the writer issues BEGIN/COMMIT itself
         self._lock = write_lock(engine) or threading.Lock()
         #: timestamps stored exactly as the ORM and the text() path store them
-        self._timestamp = DateTime(timezone=True).dialect_impl(engine.dialect).bind_processor(engine.dialect)
-        self._queue: queue.SimpleQueue[LabelWrite | None] = queue.SimpleQueue()
+        timestamp_type = DateTime(timezone=True).dialect_impl(engine.dialect)
+        self._timestamp = _processor(timestamp_type.bind_processor(engine.dialect))
+        self._queue: queue.SimpleQueue[W | None] = queue.SimpleQueue()
         #: writes submitted and not yet committed (or failed)
         self._pending = 0
         self._pending_lock = threading.Lock()
@@ -288,12 +307,12 @@ class SQLiteLabelWriter:
         self._thread = threading.Thread(target=self._run, name="sqlite-label-writer", daemon=True)
         self._thread.start()
 
-    def submit(self, write: LabelWrite) -> None:
+    def submit(self, write: W) -> None:
         with self._pending_lock:
             self._pending += 1
         self._queue.put(write)
 
-    def save_now(self, write: LabelWrite):
+    def save_now(self, write: W) -> Any:
         """Save on the calling thread (the event loop) when that cannot wait; else None.
 
         Returns the outcome (revision or Unauthenticated/SessionFinished/RevisionLimit) after COMMIT,
@@ -323,7 +342,7 @@ class SQLiteLabelWriter:
         finally:
             self._lock.release()
 
-    async def save(self, write: LabelWrite) -> int | Refusal:
+    async def save(self, write: W) -> Any:
         """The revision once the label is committed, or why it was refused: on the loop or through the thread."""
         outcome = self.save_now(write)
         if outcome is not None:
@@ -367,7 +386,7 @@ class SQLiteLabelWriter:
             with self._lock:
                 self._inline.close()
 
-    def _commit_group(self, group: list[LabelWrite]) -> list:
+    def _commit_group(self, group: list[W]) -> list:
         """Revisions or exceptions, one per write, all from one committed transaction.
 
         If the group's transaction fails, each write is retried alone, so one bad write
@@ -386,7 +405,7 @@ class SQLiteLabelWriter:
                 outcomes.append(e)
         return outcomes
 
-    def _transaction(self, group: list[LabelWrite]) -> list:
+    def _transaction(self, group: list[W]) -> list:
         conn = self._conn
         with self._lock, traced("label_group", size=len(group)):
             conn.execute("BEGIN IMMEDIATE")
@@ -398,7 +417,21 @@ class SQLiteLabelWriter:
                 raise
         return outcomes
 
-    def _save(self, conn, w: LabelWrite):
+    def _save(self, conn: sqlite3.Connection, w: W) -> Any:
+        """One write's work in the group's open transaction: its outcome (an exception object: nothing written)."""
+        raise NotImplementedError
+
+
+class SQLiteLabelWriter(GroupCommitWriter[LabelWrite]):
+    """The labels' group commit: a revision, or why the label was refused.
+
+    Why: on a 2-core machine a threadpool hop per label (and a commit per label) cost
+    more than the database work itself; with 200 participants the queue fills while one
+    group commits and the next group takes all of it. When nothing is committing,
+    ``save_now`` commits the label on the event loop itself, which is cheaper still.
+    """
+
+    def _save(self, conn: sqlite3.Connection, w: LabelWrite) -> int | Refusal:
         who = conn.execute(SQLITE_PARTICIPANT_STATUS, (w.token_hash, w.study_id)).fetchone()
         if who is None:
             return Unauthenticated()
@@ -421,10 +454,11 @@ class SQLiteLabelWriter:
         return revision
 
 
-def _deliver(group: list[LabelWrite], outcomes: list) -> None:
+def _deliver(group: list[W], outcomes: list) -> None:
     """Hand each outcome to its request's event loop: one wake-up per loop, not per label."""
     by_loop: dict[asyncio.AbstractEventLoop, list] = {}
     for write, outcome in zip(group, outcomes):
+        assert write.loop is not None  # set by save before submit
         by_loop.setdefault(write.loop, []).append((write.future, outcome))
     for loop, pairs in by_loop.items():
         try:
@@ -472,14 +506,14 @@ class TeachWrite:
     step: int
     answer: str
     response_ms: int
-    loop: object = None
-    future: object = None
+    loop: asyncio.AbstractEventLoop | None = None
+    future: asyncio.Future | None = None
     _participant: int | None = None
     _live: teach_rules._Live | None = None
     _advanced: AnswerOutcome | None = None
 
 
-class SQLiteTeachWriter(SQLiteLabelWriter):
+class SQLiteTeachWriter(GroupCommitWriter[TeachWrite]):
     """The label writer's group commit, saving teach answers: one answer = the participant lookup,
     the learner's step and its rows, in the group's ``BEGIN IMMEDIATE`` ... ``COMMIT``.
 
@@ -495,7 +529,7 @@ class SQLiteTeachWriter(SQLiteLabelWriter):
     0.3 ms (BENCHMARKS.md, teach mode); the label PUT's plain-sqlite3 path costs a fraction.
     """
 
-    def save_now(self, write: TeachWrite):
+    def save_now(self, write: TeachWrite) -> Any:
         try:
             outcome = super().save_now(write)
         except BaseException:
@@ -512,7 +546,7 @@ class SQLiteTeachWriter(SQLiteLabelWriter):
             raise
         return [_finish(w, o) for w, o in zip(group, outcomes)]
 
-    def _save(self, conn, w: TeachWrite):
+    def _save(self, conn: sqlite3.Connection, w: TeachWrite) -> Any:
         """The answer's work in the open transaction: an exception object (nothing written) or True."""
         rt = w.runtime
         who = conn.execute(SQLITE_PARTICIPANT_STATUS, (w.token_hash, rt.rs.study.id)).fetchone()
@@ -575,6 +609,7 @@ def _finish(w: TeachWrite, outcome):
     if isinstance(outcome, BaseException):
         return outcome
     live, advanced = w._live, w._advanced
+    assert live is not None  # _save set it for every answer it did not refuse
     w._participant, w._live, w._advanced = None, None, None
     if advanced is not None:
         teach_rules._committed(live, advanced)
