@@ -20,7 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from app.api.routes import admin, checks, export, labels, replay, sessions, teach
+from app.api.routes import admin, export, sessions
 from app.api.routes import study as study_routes
 from app.core.config import Settings, get_settings
 from app.core.db import (WalCheckpointer, ensure_sqlite_directory, is_sqlite_file, make_engine, pool_capacity,
@@ -33,13 +33,12 @@ from app.core.http import (BodyLimitMiddleware, DatabaseSlotsMiddleware, Securit
                            SingleValuedHeadersMiddleware)
 from app.core.security import resolve_pseudonym_secret
 from app.services.dashboard import DashboardFigures
-from app.services.labels import PostgresLabelWriter
 from app.services.limits import SessionStartLimits
-from app.services.participants import PostgresSessions
+from app.services.stores.base import stores_for
 from app.study_media import StudyMedia, find_rendered, load_media_set
 from app.services.study import RunningStudy, record_study
-from app.rendering.atlas import MoveAtlas, find_atlas
-from app.services.teach import TeachRuntime
+from app.modes import mode_of, mode_serving
+from app.modes.base import Assets
 from pipeline.study import StudyDefinition, load_study
 
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
@@ -48,12 +47,14 @@ HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 
 def create_app(settings: Settings | None = None, *, study: StudyDefinition | None = None,
-               media: StudyMedia | None = None, atlas: MoveAtlas | None = None) -> FastAPI:
+               media: StudyMedia | None = None, assets: Assets | None = None) -> FastAPI:
     """The app for ``settings`` (default: the environment). Migrates the database to head.
 
     ``media`` defaults to the rendered directory of ``study`` under MEDIA_DIR;
-    raises ValueError when there is none (run ``clear-study render``). A teach-mode
-    study also needs its move atlas (``atlas``, by default found under MEDIA_DIR).
+    raises ValueError when there is none (run ``clear-study render``). A mode that renders
+    more than the clips (the teach mode's move atlas: app.modes) also needs that
+    (``assets``, by default found under MEDIA_DIR). The study's mode chooses the
+    participant page, the routers, the runtime and the dashboard's panel.
     """
     settings = settings or get_settings()
     study = study or load_study(settings.STUDY_FILE)
@@ -68,6 +69,8 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     upgrade_to_head(url)
     engine = make_engine(url, sqlite_synchronous=settings.SQLITE_SYNCHRONOUS)
     sessionmaker = session_factory(engine)
+    #: the participant hot paths' stores, chosen once for this database (the routes never ask which)
+    stores = stores_for(engine, sessionmaker)
     with sessionmaker() as db:
         record_study(db, study)
     one_session = (settings.ONE_SESSION_PER_WORKER if settings.ONE_SESSION_PER_WORKER is not None
@@ -86,22 +89,20 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     if is_sqlite_file(engine):
         app.state.wal_checkpointer = WalCheckpointer(engine, bound_bytes=settings.WAL_BOUND_MB * 2**20)
     app.state.sessionmaker = sessionmaker
-    #: PostgreSQL's label group commit, started by the lifespan on the serving event loop
-    app.state.postgres_label_writer = None
-    #: PostgreSQL's session start / progress / completion in plain SQL, likewise
-    app.state.postgres_sessions = None
+    app.state.stores = stores
     app.state.running_study = running
     app.state.session_limits = SessionStartLimits.from_settings(settings)
     app.state.dashboard = DashboardFigures(running)
     with sessionmaker() as db:  # the dashboard's one full read, here rather than in its first request
         app.state.dashboard.warm_up(db)
-    app.state.teach_runtime = None
-    if study.mode == "teach":
-        atlas = atlas or find_atlas(study, settings.media_dir)
-        if atlas is None:
-            raise ValueError(f"no move atlas for teach study {study.id!r} under {settings.media_dir}; "
+    mode = app.state.mode = mode_of(study)
+    if mode.render is not None:
+        assets = assets or mode.render.find(study, settings.media_dir)
+        if assets is None:
+            raise ValueError(f"no {mode.render.name} for {mode.name} study {study.id!r} under {settings.media_dir}; "
                              "run `clear-study render` or start `clear-study serve` without --no-render")
-        app.state.teach_runtime = TeachRuntime(running, atlas)
+    #: the state the mode's endpoints share (the teach mode's learners), or None
+    app.state.runtime = mode.runtime(running, assets) if mode.runtime is not None else None
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.openapi = lambda: plain_error_openapi(app)
@@ -111,13 +112,13 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     app.add_middleware(SingleValuedHeadersMiddleware)
     app.add_middleware(DatabaseSlotsMiddleware, slots=pool_capacity(engine))
     app.add_middleware(SecurityHeadersMiddleware)
-    for module in (study_routes, sessions, labels, checks, admin, export, replay, teach):
-        app.include_router(module.router)
-    app.include_router(teach.admin_router)
+    # the routers of every mode, then this mode's own: another mode's endpoints answer 404 here
+    for router in (study_routes.router, sessions.router, admin.router, export.router, *mode.routers):
+        app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.mount("/media", StaticFiles(directory=media.directory), name="media")
-    if study.mode == "teach":
-        app.mount("/atlas", StaticFiles(directory=atlas.directory), name="atlas")
+    if mode.render is not None:
+        app.mount(mode.render.url, StaticFiles(directory=assets.directory), name=mode.render.url.strip("/"))
     return app
 
 
@@ -145,7 +146,8 @@ def _limit_worker_threads(n_threads: int):
     With dozens of threads runnable, the one holding the SQLite writer lock waits
     for the GIL behind all the others and throughput collapsed (bench/server.py:
     ~130 labels/s at 50 concurrent participants with 40 threads). It also starts and
-    stops what lives on the serving event loop: PostgreSQL's label writer and session path, and the master watch.
+    stops what lives on the serving event loop: the master watch, and at shutdown the stores'
+    event-loop connections (PostgreSQL's; they reconnect if the app is served again).
     """
 
     @asynccontextmanager
@@ -153,8 +155,6 @@ def _limit_worker_threads(n_threads: int):
         anyio.to_thread.current_default_thread_limiter().total_tokens = n_threads
         freeze_startup_objects()
         stop_watch = watch_master()  # a worker of `serve --workers N` ends with its master
-        writer = app.state.postgres_label_writer = PostgresLabelWriter.for_engine(app.state.engine)
-        sessions = app.state.postgres_sessions = PostgresSessions.for_engine(app.state.engine)
         loop_watch = asyncio.create_task(stall_trace.watch_loop()) if stall_trace is not None else None
         try:
             yield
@@ -162,11 +162,7 @@ def _limit_worker_threads(n_threads: int):
             app.state.dashboard.close()  # its worker process ends with the server
             if loop_watch is not None:
                 loop_watch.cancel()
-            app.state.postgres_label_writer = app.state.postgres_sessions = None
-            if writer is not None:
-                await writer.close()
-            if sessions is not None:
-                await sessions.close()
+            await app.state.stores.close()
             if stop_watch is not None:
                 stop_watch.set()
 
@@ -174,11 +170,17 @@ def _limit_worker_threads(n_threads: int):
 
 
 async def _http_error(request: Request, exc: StarletteHTTPException):
-    """FastAPI's answer to an HTTPException, with a 405's Allow listing every route of the path.
+    """FastAPI's answer to an HTTPException, with a 405's Allow listing every route of the path,
+    and a 404 for another study mode's endpoint that says so.
 
     Starlette's 405 names the methods of the first route whose path matched only, so a path
     served by two routes (GET and POST /api/teach/session) answered ``Allow: POST``.
     """
+    if exc.status_code == 404 and exc.detail == "Not Found":  # no route matched (a route's own 404 has its detail)
+        owner = mode_serving(request.scope)
+        if owner is not None and owner is not request.app.state.mode:
+            exc = StarletteHTTPException(404, f"this study is in the {request.app.state.mode.name} mode; "
+                                              f"{request.url.path} is the {owner.name} mode's")
     if exc.status_code == 405:
         routes = request.app.router.routes
         allowed = [method for method in HTTP_METHODS
