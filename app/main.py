@@ -103,9 +103,10 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
                              "run `clear-study render` or start `clear-study serve` without --no-render")
     #: the state the mode's endpoints share (the teach mode's learners), or None
     app.state.runtime = mode.runtime(running, assets) if mode.runtime is not None else None
-    app.add_exception_handler(RequestValidationError, _validation_error)
-    app.add_exception_handler(StarletteHTTPException, _http_error)
-    app.openapi = lambda: plain_error_openapi(app)
+    # Starlette types a handler as taking any Exception, though it passes only the one registered
+    app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(StarletteHTTPException, _http_error)  # type: ignore[arg-type]
+    app.openapi = lambda: plain_error_openapi(app)  # type: ignore[method-assign]  # FastAPI's documented way to replace the schema
     # the last added is the outermost: security headers go on every response, a 500 included
     app.add_middleware(StorageFaultMiddleware)  # innermost: its 503s get the headers below
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.MAX_BODY_BYTES)
@@ -118,6 +119,7 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.mount("/media", StaticFiles(directory=media.directory), name="media")
     if mode.render is not None:
+        assert assets is not None  # found above, or the app was refused
         app.mount(mode.render.url, StaticFiles(directory=assets.directory), name=mode.render.url.strip("/"))
     return app
 

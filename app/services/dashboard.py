@@ -30,7 +30,7 @@ import threading
 import time
 from collections import Counter
 from datetime import datetime, timedelta, UTC
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from sqlalchemy import Integer, String, Text, case, column, exists, func, select, table
@@ -188,13 +188,13 @@ class DashboardFigures:
         now = now or datetime.now(UTC)
         with self._lock:
             self._follow(db)
-            by_action = {key: Counter() for key in self._rs.actions}
+            by_action: dict[tuple[int, int], Counter[str]] = {key: Counter() for key in self._rs.actions}
             for (clip, step, label, debug), n in self._tallies.items():
                 if (clip, step) in by_action and (include_debug or not debug):
                     by_action[(clip, step)][label] += n
             counts = self._status_counts(db, abandon_minutes, now)
             quality = self._overview(include_debug, flag, page)
-        statuses = Counter()
+        statuses: Counter[tuple[str, int]] = Counter()
         for (status, screened, debug), n in counts.items():
             if include_debug or not debug:
                 statuses[(status, screened)] += n
@@ -314,6 +314,8 @@ class DashboardFigures:
             self._count_all(db)
             self._save(db)
             return
+        last_seen = self._last_event_id
+        assert last_seen is not None  # _load set it
         e, prev = LabelEvent, aliased(LabelEvent)
         query = (
             select(e.id, e.clip, e.step, e.label, prev.label, _DEBUG, Participant.study_id, Participant.study_digest,
@@ -326,10 +328,10 @@ class DashboardFigures:
         # two statements, not one with "id > last OR id IN gaps": SQLite answers that OR by
         # scanning every label event (1.5 M at 100,000 sessions); each alone is an id lookup
         conn = db.connection()
-        events = plain_rows(conn, query.where(e.id > self._last_event_id))  # ids only are bound
+        events = plain_rows(conn, query.where(e.id > last_seen))  # ids only are bound
         if self._gaps:
             events = sorted(plain_rows(conn, query.where(e.id.in_(list(self._gaps)))) + events, key=lambda r: r[0])
-        expected = self._last_event_id + 1
+        expected = last_seen + 1
         # every study's events are read, so that another study's ids are not taken for gaps
         for event_id, clip, step, label, previous, debug, study_id, digest, participant, ms, revision in events:
             if event_id in self._gaps:
@@ -345,8 +347,8 @@ class DashboardFigures:
             if previous is not None:
                 self._tallies[(clip, step, previous, debug)] -= 1
             self._tallies[(clip, step, label, debug)] += 1
-        changed = expected - 1 > self._last_event_id or bool(self._gaps)
-        self._last_event_id = max(self._last_event_id, expected - 1)
+        changed = expected - 1 > last_seen or bool(self._gaps)
+        self._last_event_id = max(last_seen, expected - 1)
         stale = time.time() - GAP_SECONDS
         self._gaps = {i: t for i, t in self._gaps.items() if t > stale}  # rolled back: they never come
         # saved at most every SAVE_EVERY_S: each save waits for the SQLite write lock behind the
@@ -375,6 +377,7 @@ class DashboardFigures:
         request does not wait for the SQLite write lock behind the participants' label writes (seconds
         under load). Snapshots are whole: whichever lands last, a restart replays the events after it.
         """
+        assert self._last_event_id is not None  # saved only once loaded or counted
         snapshot = (self._rs.study.id, dict(self._tallies), self._last_event_id, dict(self._gaps))
         if not in_background:
             self._write(db, *snapshot)
@@ -456,7 +459,7 @@ def action_figures(rs: RunningStudy, by_action: dict[tuple[int, int], Counter]) 
     oracle's answer and the share of labels that agree with it (not-sure counts as
     disagreeing), plus the share that agrees with what participants were told.
     """
-    actions = []
+    actions: list[dict[str, Any]] = []
     for (clip, step), action in sorted(rs.actions.items()):
         c = by_action[(clip, step)]
         n = sum(c.values())

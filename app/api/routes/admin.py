@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from datetime import datetime, UTC
-from typing import Literal, Annotated
+from typing import TYPE_CHECKING, Literal, Annotated
 
 from fastapi import APIRouter, Depends, Form, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse, RedirectResponse
@@ -19,6 +19,11 @@ from app.core.db import SessionDep
 from app.core.security import ADMIN_SESSION_SECONDS, admin_session_cookie, admin_token_matches
 from app.services.dashboard import quick_gil_switches
 from app.services.overview import filter_names, human_duration, human_time
+
+if TYPE_CHECKING:
+    FlagFilter = str  # the Literal is built at run time, from the flags
+else:
+    FlagFilter = Literal[filter_names()]
 
 templates.env.filters["human_time"] = human_time
 templates.env.filters["human_duration"] = human_duration
@@ -46,6 +51,7 @@ def login(request: Request, settings: SettingsDep, rs: RunningStudyDep,
                                           context={"study": rs.study, "failed": True},
                                           headers={"WWW-Authenticate": "Bearer"})
     response = RedirectResponse(url="/admin", status_code=303)
+    assert settings.ADMIN_TOKEN is not None  # admin_token_matches is False without one
     response.set_cookie(ADMIN_COOKIE, admin_session_cookie(settings.ADMIN_TOKEN, time.time()), httponly=True,
                         samesite="strict", path="/admin", secure=request.url.scheme == "https",
                         max_age=ADMIN_SESSION_SECONDS)
@@ -63,7 +69,7 @@ def logout(request: Request, rs: RunningStudyDep) -> HTMLResponse:
 
 @router.get("", response_class=HTMLResponse, dependencies=[Depends(require_admin)], responses={401: {}})
 def dashboard(request: Request, db: SessionDep, rs: RunningStudyDep, settings: SettingsDep,
-              include_debug: bool = False, flag: Annotated[Literal[filter_names()] | None, Query()] = None,
+              include_debug: bool = False, flag: Annotated[FlagFilter | None, Query()] = None,
               page: Annotated[int, Query(ge=1, le=1_000_000)] = 1,
               refresh: Annotated[int, Query(ge=0, le=3600)] = REFRESH_SECONDS) -> HTMLResponse:
     """Recruitment, statuses, counterbalancing, quality flags (``flag`` filters them, ``page`` pages
@@ -81,7 +87,7 @@ def dashboard(request: Request, db: SessionDep, rs: RunningStudyDep, settings: S
                    "include_debug": include_debug, "abandon_minutes": minutes, "refresh": refresh,
                    "filters": filter_names(), "now": time.time(),
                    "updated": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
-        return templates.TemplateResponse(request=request, name="admin/dashboard.html", context=context).body
+        return bytes(templates.TemplateResponse(request=request, name="admin/dashboard.html", context=context).body)
 
     dashboard_cache = request.app.state.dashboard
     with quick_gil_switches:  # this thread must not keep participants' requests waiting for the GIL

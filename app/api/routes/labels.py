@@ -42,7 +42,7 @@ class LabelRoute(APIRoute):
         clip, step, label, response_ms, token = parsed
         state = scope["app"].state
         status, outcome = await saved(state.stores.labels, state.running_study, token, clip, step, label, response_ms)
-        if status != 200:
+        if isinstance(outcome, dict):  # the error body of a status other than 200
             return await send_json(send, status, outcome)
         # the JSONResponse body, formatted directly (label is one of LabelIn's literals: nothing to escape)
         await send_body(send, 200, b'{"clip":%d,"step":%d,"label":"%s","revision":%d}'
