@@ -148,8 +148,10 @@ def search(width: int = 320, height: int = 240) -> None:
     import mujoco
     import numpy as np
 
+    from app.rendering import geometry
     from app.rendering import scene as sc
-    from app.rendering.framing import ARM_PARTS, FrameReader, grid_corners, polygon_area
+    from app.rendering.framing import ARM_PARTS, FrameReader, polygon_area
+    from app.rendering.geometry import grid_corners
     from app.rendering.gl import configure_gl
     from pipeline.study import StudyCamera, StudyInset, load_study
 
@@ -164,7 +166,7 @@ def search(width: int = 320, height: int = 240) -> None:
     for path in study.paths:
         for i, _ in enumerate(scene.play(path.cells, timing)):
             states.append((scene.data.qpos.copy(), scene.data.qvel.copy(), scene.data.mocap_pos.copy()))
-        ends.append(np.array([[*sc.cell_centre(c, study.grid_size), scene.hover_z] for c in path.cells]))
+        ends.append(np.array([[*geometry.cell_centre(c, study.grid_size), scene.hover_z] for c in path.cells]))
     corners = grid_corners(study.grid_size)
 
     def grid_share(camera: StudyCamera) -> tuple[float, bool]:
@@ -177,7 +179,7 @@ def search(width: int = 320, height: int = 240) -> None:
     try:
         for az, el, fovy, shift in itertools.product(SEARCH_AZIMUTHS, SEARCH_ELEVATIONS, SEARCH_FOVY, SEARCH_SHIFTS):
             tried += 1
-            lookat = (sc.GRID_CENTRE_XY[0] - shift, sc.GRID_CENTRE_XY[1], sc.TABLE_TOP_Z)
+            lookat = (geometry.GRID_CENTRE_XY[0] - shift, geometry.GRID_CENTRE_XY[1], geometry.TABLE_TOP_Z)
             camera = StudyCamera(lookat=lookat, azimuth_deg=az, elevation_deg=el, fovy_deg=fovy)
             near, far = 0.2, 8.0  # the grid's share falls as the camera moves away
             while far - near > 0.002:

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.clear import CLEARConfig
+from pipeline.outputs import json_bytes, load_curves, npz_bytes, package_versions, write_atomic
 from pipeline.placements import paper_placements, placement_label
 
 
@@ -390,24 +391,6 @@ def feedback_accuracy(counts: np.ndarray) -> dict:
 
 # --- outputs --------------------------------------------------------------------------------
 
-#: Packages whose versions are recorded in every summary.json.
-RECORDED_PACKAGES: tuple[str, ...] = ("numpy", "scipy", "scikit-learn", "numba", "llvmlite", "matplotlib", "joblib",
-                                      "clear-study")
-
-
-def package_versions() -> dict[str, str]:
-    """Versions of Python and of :data:`RECORDED_PACKAGES` (``"not installed"`` if absent)."""
-    import importlib.metadata
-    import platform
-
-    versions = {"python": platform.python_version()}
-    for name in RECORDED_PACKAGES:
-        try:
-            versions[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
-
 
 def curve_key(placement: tuple[int, int], algorithm: str) -> str:
     """The curves.npz key of one cell: ``"{x}_{y}_{algorithm}"``, e.g. ``"14_0_ps-0.25"``."""
@@ -474,72 +457,6 @@ def summarise(result: SweepResult, versions: dict[str, str] | None = None) -> di
         "placements": placements,
     }
 
-
-def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    """An uncompressed .npz (readable by ``np.load``) with fixed zip timestamps.
-
-    ``np.savez`` stamps each member with the current time, so two identical
-    runs would give different files; this writes the same format byte-for-byte
-    reproducibly.
-    """
-    import io
-    import zipfile
-
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
-        for key in arrays:
-            member = io.BytesIO()
-            np.lib.format.write_array(member, np.ascontiguousarray(arrays[key]), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.external_attr = 0o644 << 16
-            archive.writestr(info, member.getvalue())
-    return buffer.getvalue()
-
-
-def check_writable(out) -> None:
-    """Create ``out`` if needed and prove a file can be written there; ValueError (one line) if not."""
-    import os
-    import tempfile
-    from pathlib import Path
-
-    out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
-            pass
-    except OSError as e:
-        raise ValueError(f"--out {os.fspath(out)!r} is not writable: {e.strerror or e}") from None
-
-
-def write_atomic(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same directory and a rename."""
-    import os
-    import tempfile
-    from pathlib import Path
-
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def json_bytes(data) -> bytes:
-    """Deterministic, strict (no NaN) pretty JSON."""
-    import json
-
-    return (json.dumps(data, indent=2, allow_nan=False) + "\n").encode()
-
-
-def load_curves(path) -> dict[str, np.ndarray]:
-    """Every array of a curves.npz, by key."""
-    with np.load(path, allow_pickle=False) as npz:
-        return {key: npz[key] for key in npz.files}
 
 
 def write_outputs(result: SweepResult, out, versions: dict[str, str] | None = None) -> dict:

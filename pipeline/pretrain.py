@@ -170,7 +170,7 @@ def fig6_png(curves: dict[str, np.ndarray], study: StudyDefinition) -> bytes:
 
 def write_pretrained(result: Pretrained, study: StudyDefinition, out: str | Path, versions: dict | None = None) -> dict:
     """Write classifiers.npz, curves.npz, fig6.png and (last) manifest.json; return the manifest."""
-    from pipeline.experiment import check_writable, json_bytes, load_curves, npz_bytes, package_versions, write_atomic
+    from pipeline.outputs import check_writable, json_bytes, load_curves, npz_bytes, package_versions, write_atomic
     from pipeline.nb import CLEAR_CLASSES
 
     out = Path(out)

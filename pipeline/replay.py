@@ -1120,7 +1120,7 @@ def actions_png(report: dict) -> bytes:
 
 def write_replay(report: dict, study: StudyDefinition, out: str | Path) -> dict:
     """Write :data:`REPLAY_FILES` into ``out`` (replay.json last); ``report`` is :func:`full_report`'s."""
-    from pipeline.experiment import check_writable, json_bytes, write_atomic
+    from pipeline.outputs import check_writable, json_bytes, write_atomic
 
     out = Path(out)
     check_writable(out)

@@ -3,8 +3,9 @@
 ``pipeline`` imports no ``app``; inside ``app`` every import points down the layers of
 APP_LAYERS; nothing imports ``app.commands`` but the CLI (and the tests of the commands);
 the client side (CLIENT_MODULES) imports nothing of the server; nothing outside
-``tests/`` imports ``tests``; and no code edits ``sys.path`` (the benches and tests
-import the installed package).
+``tests/`` imports ``tests``; no code edits ``sys.path`` (the benches and tests
+import the installed package); services and ``pipeline`` import no web framework; and
+no import circle runs through ``app`` or ``pipeline``.
 """
 
 from __future__ import annotations
@@ -114,4 +115,73 @@ def test_no_code_edits_sys_path():
             if (isinstance(node, ast.Attribute) and node.attr == "path" and isinstance(target, ast.Name)
                     and target.id == "sys"):
                 offenders.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert offenders == []
+
+
+def import_graph(*packages: str) -> dict[str, set[str]]:
+    """Module -> the modules of ``packages`` it imports, anywhere in it (also inside functions), except
+    under ``if TYPE_CHECKING:`` (annotations only, never run). ``from a import b`` with ``a.b`` a
+    module counts as importing ``a.b``."""
+    modules = {module_of(p): p for p in python_files(*packages)}
+    graph = {}
+    for name, path in modules.items():
+        tree = ast.parse(path.read_text(), filename=str(path))
+        type_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
+                     and "TYPE_CHECKING" in ast.unparse(node.test) for n in ast.walk(node)}
+        deps: set[str] = set()
+        for node in ast.walk(tree):
+            if id(node) in type_only:
+                continue
+            if isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                subs = [f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in modules]
+                deps.update(subs if len(subs) == len(node.names) else [node.module, *subs])
+        graph[name] = {d for d in deps if d in modules and d != name}
+    return graph
+
+
+def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    circles = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while (w := stack.pop()) != v:
+                component.append(w)
+            if component:
+                circles.append(sorted([v, *component]))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(circles)
+
+
+def test_import_circles_are_found():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": {"f"}, "f": {"e"}, "g": set()}
+    assert import_circles(graph) == [["a", "b", "c"], ["e", "f"]]
+
+
+def test_no_import_circles_in_app_or_pipeline():
+    """Each module can be read, and imported, after the ones it uses (app/rendering had two circles)."""
+    assert import_circles(import_graph("app", "pipeline")) == []
+
+
+def test_services_and_pipeline_import_no_web_framework():
+    """A service is called by a route, a command or a test alike: it takes and returns data, not requests."""
+    offenders = [f"{p.relative_to(ROOT)}: {m}" for p in python_files("app/services", "pipeline")
+                 for m in imported_modules(p) if m.split(".")[0] in ("fastapi", "starlette")]
     assert offenders == []

@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     settings = load_settings() if args.out is None or args.study is None else None
     study = load_study(args.study if args.study is not None else settings.STUDY_FILE)
     out = Path(args.out) if args.out is not None else settings.DATA_DIR / CLASSIFIERS_SUBDIR
-    from pipeline.experiment import check_writable
+    from pipeline.outputs import check_writable
 
     check_writable(out)  # fail before the run, not after it
     result = pretrain(study, config)

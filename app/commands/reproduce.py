@@ -48,7 +48,8 @@ def held_options(args: argparse.Namespace) -> tuple[tuple[str, str], ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.experiment import check_parallel, check_writable, json_bytes, package_versions, write_atomic, write_outputs
+    from pipeline.experiment import check_parallel, write_outputs
+    from pipeline.outputs import check_writable, json_bytes, package_versions, write_atomic
     from pipeline.reproduce import ReproduceConfig, agent_episodes, render_markdown, run_reproduction
 
     from app.commands.simulate import progress_bar

@@ -125,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from pipeline.experiment import check_writable, run_sweep, write_outputs
+    from pipeline.experiment import run_sweep, write_outputs
+    from pipeline.outputs import check_writable
     from pipeline.tables import table1_markdown, table1_rows
 
     config = sweep_config_from(args)

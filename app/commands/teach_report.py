@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from app.core.db import existing_database
     from app.core.outputs import TEACH_REPORT_SUBDIR, new_output_dir
     from app.services.teach import taught_sessions
-    from pipeline.experiment import package_versions
+    from pipeline.outputs import package_versions
     from pipeline.plots import learning_curves_png
     from pipeline.teach_report import participant_curves_png, report_markdown, teach_report
 

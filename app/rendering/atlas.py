@@ -143,7 +143,8 @@ def ensure_atlas(study: StudyDefinition, media_root: Path, *, width: int = 640, 
     """
     from tqdm import tqdm
 
-    from app.rendering.cache import RENDERER_VERSION, check_size, package_versions
+    from app.rendering.cache import RENDERER_VERSION, check_size
+    from app.rendering.encode import rendering_versions
     from app.rendering.gl import configure_gl
 
     check_size(width, height, fps)
@@ -187,7 +188,7 @@ def ensure_atlas(study: StudyDefinition, media_root: Path, *, width: int = 640, 
     seams = _seams(partial, cells, outcomes)
     info = {"atlas_version": ATLAS_VERSION, "renderer_version": RENDERER_VERSION, "gl_backend": backend,
             "segment_frames": segment_frames(fps), "move_seconds": MOVE_SECONDS, "seams": seams,
-            "versions": package_versions()}
+            "versions": rendering_versions()}
     (partial / "render.json").write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
     manifest = _manifest(study, width, height, fps, RENDERER_VERSION)
     (partial / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")

@@ -24,12 +24,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import platform
 import shutil
 import sys
 import tempfile
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 
 from app.rendering.errors import RenderError
@@ -71,20 +69,6 @@ def check_size(width: int, height: int, fps: int) -> None:
         raise RenderError(f"video size must be even and between 16x16 and 3840x2160, got {width}x{height}")
     if not 1 <= fps <= 120:
         raise RenderError(f"fps must be between 1 and 120, got {fps}")
-
-
-def package_versions() -> dict[str, str]:
-    """Versions of Python, the rendering packages and the bundled ffmpeg, by name."""
-    from app.rendering.encode import ffmpeg_version
-
-    out = {"python": platform.python_version()}
-    for dist in ("mujoco", "gymnasium-robotics", "imageio", "imageio-ffmpeg", "numpy", "pillow"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = "missing"
-    out["ffmpeg"] = ffmpeg_version()
-    return out
 
 
 def ensure_rendered(
@@ -147,7 +131,9 @@ def _render_into(tmp: Path, study: StudyDefinition, *, width: int, height: int, 
     """Render every clip of ``study`` into the empty directory ``tmp``; manifest.json last."""
     from tqdm import tqdm
 
+    from app.rendering import geometry
     from app.rendering import scene as sc
+    from app.rendering.encode import rendering_versions
     from app.rendering.gl import configure_gl
 
     backend = configure_gl()
@@ -172,7 +158,7 @@ def _render_into(tmp: Path, study: StudyDefinition, *, width: int, height: int, 
                 clips.append(clip)
                 measured.append({
                     "index": index, "path": path.name, "cells": [list(c) for c in path.cells],
-                    "cell_centres_m": [_rounded(sc.cell_centre(c, study.grid_size)) for c in path.cells],
+                    "cell_centres_m": [_rounded(geometry.cell_centre(c, study.grid_size)) for c in path.cells],
                     "gripper_at_step_end_m": grip_at_end,
                 })
         inset_view = None if scene.inset is None else scene.inset.view
@@ -182,12 +168,12 @@ def _render_into(tmp: Path, study: StudyDefinition, *, width: int, height: int, 
         "renderer_version": RENDERER_VERSION, "width": width, "height": height, "fps": fps,
         "gl_backend": backend,
         "timing_frames": {"start": timing.start_frames, "per_action": timing.action_frames, "end": timing.end_frames},
-        "grid": {"size": study.grid_size, "cell_m": sc.grid_cell_size(study.grid_size),
-                 "centre_xy_m": list(sc.GRID_CENTRE_XY), "table_top_z_m": sc.TABLE_TOP_Z,
+        "grid": {"size": study.grid_size, "cell_m": geometry.grid_cell_size(study.grid_size),
+                 "centre_xy_m": list(geometry.GRID_CENTRE_XY), "table_top_z_m": geometry.TABLE_TOP_Z,
                  "axes": "grid +x = world +x (away from the robot); grid +y = world -y (robot's right)"},
         "camera": study.camera.model_dump(mode="json"),
         "inset_camera": None if inset_view is None else inset_view.model_dump(mode="json"),
-        "versions": package_versions(),
+        "versions": rendering_versions(),
         "clips": measured,
     }
     manifest = {

@@ -42,6 +42,17 @@ def ffmpeg_version() -> str:
     return out.splitlines()[0] if out else "unknown"
 
 
+#: The distributions a render depends on, recorded with every rendered study.
+RENDERING_PACKAGES = ("mujoco", "gymnasium-robotics", "imageio", "imageio-ffmpeg", "numpy", "pillow")
+
+
+def rendering_versions() -> dict[str, str]:
+    """Versions of Python, :data:`RENDERING_PACKAGES` ("missing" if absent) and the bundled ffmpeg, by name."""
+    from pipeline.outputs import package_versions
+
+    return {**package_versions(RENDERING_PACKAGES, absent="missing"), "ffmpeg": ffmpeg_version()}
+
+
 @functools.cache
 def check_encoders() -> None:
     """Raise RenderError unless the bundled ffmpeg has libx264 and libvpx-vp9."""

@@ -12,7 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.rendering import scene as sc
+from app.rendering import geometry
+from app.rendering.geometry import grid_corners
+from app.rendering.scene import FetchGridScene
 
 #: ITU-R BT.601 luma weights: the grey a black-and-white screen or print shows.
 LUMA_WEIGHTS = (0.299, 0.587, 0.114)
@@ -78,15 +80,6 @@ class FrameReading:
     inset_gripper_px: tuple[float, float] | None = None
 
 
-def grid_corners(grid_size: int) -> np.ndarray:
-    """World (x, y, z) in metres of the grid's four corners on its top face, in order around it, (4, 3)."""
-    half = sc.GRID_SIDE_M / 2
-    cx, cy = sc.GRID_CENTRE_XY
-    z = sc.TABLE_TOP_Z + sc.GRID_THICKNESS_M
-    return np.array([[cx - half, cy - half, z], [cx + half, cy - half, z],
-                     [cx + half, cy + half, z], [cx - half, cy + half, z]])
-
-
 def polygon_area(points: np.ndarray) -> float:
     """Area of a simple polygon with vertices ``points`` (n, 2) in order (shoelace formula)."""
     x, y = points[:, 0], points[:, 1]
@@ -105,17 +98,17 @@ def inside_convex(points: np.ndarray, width: int, height: int) -> np.ndarray:
 
 def nearest_cell(xy: np.ndarray, grid_size: int) -> tuple[int, int]:
     """The cell whose centre is nearest to the world point ``xy`` (2,) m, clipped to the grid."""
-    s = sc.grid_cell_size(grid_size)
+    s = geometry.grid_cell_size(grid_size)
     half = (grid_size - 1) / 2
-    gx = round((xy[0] - sc.GRID_CENTRE_XY[0]) / s + half)
-    gy = round(-(xy[1] - sc.GRID_CENTRE_XY[1]) / s + half)
+    gx = round((xy[0] - geometry.GRID_CENTRE_XY[0]) / s + half)
+    gy = round(-(xy[1] - geometry.GRID_CENTRE_XY[1]) / s + half)
     return (min(max(gx, 0), grid_size - 1), min(max(gy, 0), grid_size - 1))
 
 
 class FrameReader:
     """Reads frames of one scene; ``read(frame)`` measures the scene's current state."""
 
-    def __init__(self, scene: sc.FetchGridScene):
+    def __init__(self, scene: FetchGridScene):
         import mujoco
 
         self.scene = scene
@@ -164,7 +157,7 @@ class FrameReader:
         grip = scene.grip_position()
         n = scene.study.grid_size
         cell = nearest_cell(grip[:2], n)
-        centre = np.array([*sc.cell_centre(cell, n), sc.TABLE_TOP_Z + sc.GRID_THICKNESS_M])
+        centre = np.array([*geometry.cell_centre(cell, n), geometry.TABLE_TOP_Z + geometry.GRID_THICKNESS_M])
         u, v = scene.project(centre)[0]
         iu, iv = int(u), int(v)
         on_frame = 0 <= iu < scene.width and 0 <= iv < scene.height

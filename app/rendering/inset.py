@@ -15,13 +15,17 @@ fixed, so the inset never jumps between frames, clips or the teach atlas's moves
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from app.rendering import scene as sc
+from app.rendering import geometry
 from app.rendering.errors import RenderError
-from app.rendering.framing import grid_corners
+from app.rendering.geometry import grid_corners
 from pipeline.study import StudyCamera, StudyInset
+
+if TYPE_CHECKING:  # the scene owns its inset and passes itself in: no import at run time
+    from app.rendering.scene import FetchGridScene
 
 #: The robot's bodies (``robot0:`` prefix omitted) the overview keeps in its frame: the
 #: whole arm and the head, so that the robot reads as a Fetch reaching over the table.
@@ -42,7 +46,7 @@ BORDER_OUTER = (0, 0, 0)
 BORDER_INNER = (255, 255, 255)
 
 
-def overview_camera(scene: sc.FetchGridScene) -> StudyCamera:
+def overview_camera(scene: FetchGridScene) -> StudyCamera:
     """A view of the whole robot and the grid for ``scene``'s current pose, turned a little from the study's camera.
 
     The lookat and distance are fitted so that the grid's corners and
@@ -77,7 +81,7 @@ def overview_camera(scene: sc.FetchGridScene) -> StudyCamera:
     return camera
 
 
-def _fit_distance(scene: sc.FetchGridScene, camera: StudyCamera, points: np.ndarray, size: np.ndarray) -> float:
+def _fit_distance(scene: FetchGridScene, camera: StudyCamera, points: np.ndarray, size: np.ndarray) -> float:
     """The smallest distance (m, to 1 mm) at which ``points`` (n, 3) project inside the margin."""
     near, far = 0.3, 10.0
     while far - near > 0.001:
@@ -110,7 +114,7 @@ def inset_layout(settings: StudyInset, width: int, height: int) -> tuple[tuple[i
 CHECK_WIDTH = 640
 
 
-def covered_by_inset(scene: sc.FetchGridScene, settings: StudyInset) -> list[str]:
+def covered_by_inset(scene: FetchGridScene, settings: StudyInset) -> list[str]:
     """What of the grid and the two cubes the inset would cover in the clips' view: [] if nothing.
 
     Judged on the projection of the grid's top face (the start cell's outline and the
@@ -125,11 +129,11 @@ def covered_by_inset(scene: sc.FetchGridScene, settings: StudyInset) -> list[str
     mask = Image.new("1", (width, height))
     ImageDraw.Draw(mask).polygon([tuple(p) for p in project(grid_corners(n))], fill=1)
     covered = ["the grid"] if np.asarray(mask)[v0:v1, u0:u1].any() else []
-    side = sc.object_side(n)
+    side = geometry.object_side(n)
     for name, cell in (("the goal cube", study.goal), ("the distractor cube", study.distractor)):
-        cx, cy = sc.cell_centre(cell, n)[:2]
+        cx, cy = geometry.cell_centre(cell, n)[:2]
         corners = np.array([[cx + dx, cy + dy, z] for dx in (-side / 2, side / 2) for dy in (-side / 2, side / 2)
-                            for z in (sc.TABLE_TOP_Z, sc.TABLE_TOP_Z + sc.GRID_THICKNESS_M + side)])
+                            for z in (geometry.TABLE_TOP_Z, geometry.TABLE_TOP_Z + geometry.GRID_THICKNESS_M + side)])
         uv = project(corners)
         if uv[:, 0].max() >= u0 and uv[:, 0].min() < u1 and uv[:, 1].max() >= v0 and uv[:, 1].min() < v1:
             covered.append(name)
@@ -142,7 +146,7 @@ class Inset:
     Creating one resets ``scene`` to the study's start (the pose the camera is fitted to).
     """
 
-    def __init__(self, scene: sc.FetchGridScene, settings: StudyInset):
+    def __init__(self, scene: FetchGridScene, settings: StudyInset):
         import mujoco
 
         self._mujoco = mujoco
@@ -165,7 +169,7 @@ class Inset:
         self.camera.elevation = self.view.elevation_deg
         self.renderer = mujoco.Renderer(scene.model, self.height, self.width)
         self._update_scene()
-        self.project = sc.Projection.of(self.renderer, self.width, self.height)
+        self.project = geometry.Projection.of(self.renderer, self.width, self.height)
         self._frame = np.empty((v1 - v0, u1 - u0, 3), dtype=np.uint8)
         self._frame[:] = BORDER_OUTER
         self._frame[self.border:-self.border, self.border:-self.border] = BORDER_INNER
@@ -190,7 +194,7 @@ class Inset:
     def segmentation(self) -> np.ndarray:
         """What each pixel of the overview shows, int32 (height, width, 2) as
         :meth:`app.rendering.scene.FetchGridScene.segmentation`."""
-        return sc.render_segmentation(self.renderer, self._update_scene)
+        return geometry.render_segmentation(self.renderer, self._update_scene)
 
     def paste(self, frame: np.ndarray) -> np.ndarray:
         """Draw the bordered overview of the current state into ``frame`` (in place); returns ``frame``."""

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.rendering import geometry
 from app.rendering import scene as sc
 from pipeline.actions import DELTAS
 from pipeline.study import Cell, StudyDefinition, move_is_correct
@@ -59,8 +60,8 @@ def _font(height: int):
 
 def _table_px(scene: sc.FetchGridScene, cell: Cell) -> np.ndarray:
     """Pixel (u, v) of a cell's centre on the grid."""
-    x, y = sc.cell_centre(cell, scene.study.grid_size)
-    return scene.project(np.array([x, y, sc.TABLE_TOP_Z + sc.GRID_THICKNESS_M]))[0]
+    x, y = geometry.cell_centre(cell, scene.study.grid_size)
+    return scene.project(np.array([x, y, geometry.TABLE_TOP_Z + geometry.GRID_THICKNESS_M]))[0]
 
 
 def _arrow(draw, start, end, width: int, dashed: bool) -> None:
@@ -108,9 +109,9 @@ def guide_still(scene: sc.FetchGridScene) -> np.ndarray:
     others_u = {role: _table_px(scene, study.objects_cell(role))[0] for role in (told, other)}
     for role, text in ((told, f"{study.objects[told].name}:\njudge by this one"),
                        (other, f"{study.objects[other].name}:\nnot the target")):
-        side = sc.object_side(study.grid_size)
-        x, y = sc.cell_centre(study.objects_cell(role), study.grid_size)
-        u, v = scene.project(np.array([x, y, sc.TABLE_TOP_Z + sc.GRID_THICKNESS_M + side / 2]))[0]
+        side = geometry.object_side(study.grid_size)
+        x, y = geometry.cell_centre(study.objects_cell(role), study.grid_size)
+        u, v = scene.project(np.array([x, y, geometry.TABLE_TOP_Z + geometry.GRID_THICKNESS_M + side / 2]))[0]
         r = 0.75 * cell_px
         for colour, w in ((OUTLINE, line + 4), (INK, line)):
             draw.ellipse([u - r, v - r, u + r, v + r], outline=colour, width=w)
@@ -166,7 +167,7 @@ def write_stills(study: StudyDefinition, out_dir: Path, *, width: int, height: i
     """
     import imageio.v3 as iio
 
-    from app.rendering.cache import package_versions
+    from app.rendering.encode import rendering_versions
     from app.rendering.gl import configure_gl
 
     backend = configure_gl()
@@ -205,7 +206,7 @@ def write_stills(study: StudyDefinition, out_dir: Path, *, width: int, height: i
                      f"{fig5_description(study, index)} |")
     (out_dir / "stills.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
     info = {"study_id": study.id, "study_digest": study.digest(), "width": width, "height": height,
-            "gl_backend": backend, "camera": study.camera.model_dump(mode="json"), "versions": package_versions(),
+            "gl_backend": backend, "camera": study.camera.model_dump(mode="json"), "versions": rendering_versions(),
             "files": [p.name for p in written] + ["stills.md"]}
     (out_dir / "stills.json").write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
     return written + [out_dir / "stills.md", out_dir / "stills.json"]

@@ -55,7 +55,7 @@ def replay_to_directory(
     classifiers were pretrained under, recorded in replay.json's ``config.clear``.
     """
     from pipeline.baselines import CROWD_RESAMPLES, MACE_RESTARTS
-    from pipeline.experiment import package_versions
+    from pipeline.outputs import package_versions
     from pipeline.pretrain import load_classifiers
     from pipeline.replay import full_report, replay_report, rows_digest, select_labels, write_replay
     from pipeline.study import check_ground_truth

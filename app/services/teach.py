@@ -93,7 +93,7 @@ class TeachRuntime:
     # -- sessions ------------------------------------------------------------------------
     def new_session_row(self, participant_id: int) -> TeachSession:
         """The teach_sessions row of a new participant: seed, plan, classifier, versions."""
-        from pipeline.experiment import package_versions
+        from pipeline.outputs import package_versions
 
         seed = session_seed(self.settings.seed, f"{self.rs.study.id}:{participant_id}")
         classifier = None

@@ -15,9 +15,11 @@ import pytest
 
 from app.rendering import RENDERER_VERSION, RenderError, ensure_rendered, media_directory
 from app.rendering import cache as render_cache
+from app.rendering import geometry
 from app.rendering import scene as scene_module
 from app.rendering.encode import ClipEncoder, ffmpeg_exe
-from app.rendering.framing import FrameReader, grid_corners
+from app.rendering.framing import FrameReader
+from app.rendering.geometry import grid_corners
 from app.rendering.gl import INSTALL_HINT, choose_backend, configure_gl
 from pipeline.study import load_study
 
@@ -81,11 +83,11 @@ def test_gripper_ends_each_action_over_the_next_cell(rendered, study):
     for clip, path in zip(info["clips"], study.paths):
         assert clip["cells"] == [list(c) for c in path.cells]
         for k, grip in enumerate(clip["gripper_at_step_end_m"]):
-            target = scene_module.cell_centre(path.cells[k + 1], study.grid_size)
+            target = geometry.cell_centre(path.cells[k + 1], study.grid_size)
             assert np.linalg.norm(np.array(grip[:2]) - target) < 0.003
         # hovering over the table, lowered onto the object at the end of the paper's paths
         zs = [g[2] for g in clip["gripper_at_step_end_m"]]
-        top = scene_module.TABLE_TOP_Z + scene_module.object_side(study.grid_size)
+        top = geometry.TABLE_TOP_Z + geometry.object_side(study.grid_size)
         assert all(z > top for z in zs)
         if path.role == "main":
             assert zs[-1] < zs[0] - 0.01
@@ -118,9 +120,9 @@ def _projection_error(scene, study) -> float:
     for which in ("goal", "distractor"):
         gid = scene.model.geom(f"object_{which}").id
         v, u = np.nonzero((seg[..., 0] == gid) & (seg[..., 1] == 5))  # 5: mjOBJ_GEOM
-        side = scene_module.object_side(study.grid_size)
-        x, y = scene_module.cell_centre(study.objects_cell(which), study.grid_size)
-        centre = [x, y, scene_module.TABLE_TOP_Z + scene_module.GRID_THICKNESS_M + side / 2]
+        side = geometry.object_side(study.grid_size)
+        x, y = geometry.cell_centre(study.objects_cell(which), study.grid_size)
+        centre = [x, y, geometry.TABLE_TOP_Z + geometry.GRID_THICKNESS_M + side / 2]
         worst = max(worst, float(np.linalg.norm(scene.project(np.array(centre))[0] - [u.mean() + 0.5, v.mean() + 0.5])))
     return worst
 
@@ -245,12 +247,12 @@ def test_the_inset_is_drawn_live_into_every_frame_and_the_guide(study):
         guide = guide_still(scene)
         plain, overview_at_start = scene.render_view(), inset.render()
         n = study.grid_size
-        cell_px = max(np.linalg.norm(scene.project(np.array([[*scene_module.cell_centre(c, n), 0.4]]))[0]
-                                     - scene.project(np.array([[*scene_module.cell_centre((0, 0), n), 0.4]]))[0])
+        cell_px = max(np.linalg.norm(scene.project(np.array([[*geometry.cell_centre(c, n), 0.4]]))[0]
+                                     - scene.project(np.array([[*geometry.cell_centre((0, 0), n), 0.4]]))[0])
                       for c in ((1, 0), (0, 1)))
-        cubes = {w: scene.project(np.array([[*scene_module.cell_centre(study.objects_cell(w), n),
-                                              scene_module.TABLE_TOP_Z + scene_module.GRID_THICKNESS_M
-                                              + scene_module.object_side(n) / 2]]))[0] for w in ("goal", "distractor")}
+        cubes = {w: scene.project(np.array([[*geometry.cell_centre(study.objects_cell(w), n),
+                                              geometry.TABLE_TOP_Z + geometry.GRID_THICKNESS_M
+                                              + geometry.object_side(n) / 2]]))[0] for w in ("goal", "distractor")}
     finally:
         scene.close()
     last = frames[-1]
@@ -344,19 +346,19 @@ def test_markers_show_the_start_cell_and_the_cell_under_the_gripper(study):
     try:
         scene.reset(study.start)
         seg = scene.segmentation()
-        n, cell = study.grid_size, scene_module.grid_cell_size(study.grid_size)
-        z = scene_module.TABLE_TOP_Z + scene_module.GRID_THICKNESS_M
+        n, cell = study.grid_size, geometry.grid_cell_size(study.grid_size)
+        z = geometry.TABLE_TOP_Z + geometry.GRID_THICKNESS_M
 
         def shows(xy):
             u, v = scene.project(np.array([*xy, z]))[0]
             return tuple(seg[int(v), int(u)])
 
         marker = (-1, 0)  # decoration drawn by the renderer: mjOBJ_UNKNOWN
-        centre = scene_module.cell_centre(study.start, n)
+        centre = geometry.cell_centre(study.start, n)
         edge = centre + [cell * (0.5 - scene_module.START_OUTLINE_FRACTION / 2), 0.0]
         assert shows(centre) == marker, "the gripper's shadow lies on its cell"
         assert shows(edge) == marker, "the start cell's outline"
-        other = scene_module.cell_centre((5, 5), n)
+        other = geometry.cell_centre((5, 5), n)
         assert shows(other) == (scene.model.geom("study_grid").id, 5)
         # the Fetch's blue covers are grey: no geom but the blue cube is blue
         blue = np.array(study.objects["distractor"].rgba[:3])
@@ -389,7 +391,7 @@ def test_camera_is_a_study_setting(study, tmp_path):
 
 
 def test_cell_mapping_axes():
-    c = scene_module.cell_centre
+    c = geometry.cell_centre
     assert np.allclose(c((0, 0), 6), [1.15, 0.90]) and np.allclose(c((5, 5), 6), [1.45, 0.60])
     assert np.allclose(c((1, 0), 6) - c((0, 0), 6), [0.06, 0.0])  # grid +x = world +x
     assert np.allclose(c((0, 1), 6) - c((0, 0), 6), [0.0, -0.06])  # grid +y = world -y

@@ -14,17 +14,14 @@ from pipeline.experiment import (
     SweepConfig,
     SweepResult,
     check_backend,
-    check_writable,
     placement_seed,
     chunk_sizes,
     curve_key,
-    load_curves,
-    npz_bytes,
     parse_algorithms,
     run_sweep,
     summarise,
-    write_atomic,
 )
+from pipeline.outputs import check_writable, load_curves, npz_bytes, write_atomic
 from pipeline.placements import paper_placements, parse_placements, placement_label
 from pipeline.task import PLACEMENTS, ReachTask
 from pipeline.teacher import static_p_star
