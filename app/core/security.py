@@ -10,6 +10,8 @@ import tempfile
 from pathlib import Path
 from urllib.parse import urlsplit
 
+from itsdangerous import BadSignature, URLSafeSerializer
+
 PSEUDONYM_KEY_FILE = "pseudonym.key"
 
 
@@ -48,29 +50,43 @@ def admin_token_matches(given: str | None, expected: str | None) -> bool:
 
 #: how long an admin login lasts
 ADMIN_SESSION_SECONDS = 12 * 3600
+#: longer cookies are refused unread (a real one is about 120 characters)
+ADMIN_COOKIE_MAX_CHARS = 256
 
 
-def _admin_cookie_key(admin_token: str) -> bytes:
-    """The signing key of admin cookies: derived from ADMIN_TOKEN, so changing the token logs everyone out."""
-    return hashlib.sha256(b"clear-study admin session\0" + admin_token.encode("utf-8", "surrogatepass")).digest()
+def _admin_serializer(admin_token: str) -> URLSafeSerializer:
+    """Signs admin cookies (itsdangerous, HMAC-SHA256) with a key derived from ADMIN_TOKEN, so changing
+    the token logs everyone out; the salt keeps these signatures apart from any other use of the token."""
+    return URLSafeSerializer(admin_token, salt="clear-study admin session",
+                             signer_kwargs={"digest_method": hashlib.sha256})
 
 
 def admin_session_cookie(admin_token: str, now: float) -> str:
-    """``<expiry unix seconds>.<HMAC-SHA256 hex>``: proves a login until the expiry, never contains the token."""
-    expires = int(now) + ADMIN_SESSION_SECONDS
-    signature = hmac.new(_admin_cookie_key(admin_token), f"admin:{expires}".encode(), hashlib.sha256).hexdigest()
-    return f"{expires}.{signature}"
+    """A signed ``{"sid": <random id>, "exp": <expiry unix seconds>}``: proves a login until the expiry and
+    never contains the token. The session id names this login alone (for revoking it on logout)."""
+    payload = {"sid": secrets.token_urlsafe(16), "exp": int(now) + ADMIN_SESSION_SECONDS}
+    return _admin_serializer(admin_token).dumps(payload)
+
+
+def admin_session_id(cookie: str | None, admin_token: str | None, now: float) -> str | None:
+    """The session id of an unexpired cookie signed with this ADMIN_TOKEN's key; None for any other cookie."""
+    if not cookie or not admin_token or len(cookie) > ADMIN_COOKIE_MAX_CHARS:
+        return None
+    try:
+        payload = _admin_serializer(admin_token).loads(cookie)
+    except BadSignature:  # tampered, signed with another token, or not a cookie of ours at all
+        return None
+    if not isinstance(payload, dict) or not isinstance(payload.get("sid"), str):
+        return None
+    expires = payload.get("exp")
+    if not isinstance(expires, int) or isinstance(expires, bool) or expires <= now:
+        return None
+    return payload["sid"]
 
 
 def admin_session_valid(cookie: str | None, admin_token: str | None, now: float) -> bool:
-    """True for an unexpired cookie signed with this ADMIN_TOKEN's key (compared in constant time)."""
-    if not cookie or not admin_token or len(cookie) > 128:
-        return False
-    expires, _, signature = cookie.partition(".")
-    if not expires.isascii() or not expires.isdigit() or int(expires) <= now:
-        return False
-    expected = hmac.new(_admin_cookie_key(admin_token), f"admin:{expires}".encode(), hashlib.sha256).hexdigest()
-    return hmac.compare_digest(signature.encode("utf-8", "surrogatepass"), expected.encode())
+    """True for an unexpired cookie signed with this ADMIN_TOKEN's key (itsdangerous compares in constant time)."""
+    return admin_session_id(cookie, admin_token, now) is not None
 
 
 def resolve_pseudonym_secret(configured: str | None, data_dir: Path) -> bytes:

@@ -327,23 +327,47 @@ def test_admin_token_is_compared_in_constant_time(client, monkeypatch):
 
 
 def test_the_admin_cookie_is_signed_expiring_and_not_the_token(client, monkeypatch):
+    import hashlib
+
+    from itsdangerous import URLSafeSerializer
+
     from app.api.deps import ADMIN_COOKIE
     from app.core import security
 
     assert admin_login(client).status_code == 303
     cookie = client.cookies.get(ADMIN_COOKIE)
     assert ADMIN_TOKEN not in cookie and client.get("/admin").status_code == 200
-    expires = int(cookie.split(".")[0])
+    payload = security._admin_serializer(ADMIN_TOKEN).loads(cookie)
+    expires, sid = payload["exp"], payload["sid"]
+    assert set(payload) == {"sid", "exp"} and len(sid) >= 20
     client.cookies.clear()
-    # the token itself as the cookie, a tampered expiry, and an expired cookie are all refused
-    for forged in (ADMIN_TOKEN, f"{expires + 3600}.{cookie.split('.')[1]}"):
+    # a later expiry with the old signature, the same payload signed with another key, and the token itself
+    later = URLSafeSerializer(ADMIN_TOKEN, salt="clear-study admin session",
+                              signer_kwargs={"digest_method": hashlib.sha256}).dumps({"sid": sid, "exp": expires + 3600})
+    tampered = f"{later.rsplit('.', 1)[0]}.{cookie.rsplit('.', 1)[1]}"
+    other_key = URLSafeSerializer("another-token-0123456789", salt="clear-study admin session",
+                                  signer_kwargs={"digest_method": hashlib.sha256}).dumps(payload)
+    for forged in (ADMIN_TOKEN, tampered, other_key, cookie[:-1] + ("A" if cookie[-1] != "A" else "B"), "x" * 300):
         client.cookies.set(ADMIN_COOKIE, forged)
-        assert client.get("/admin").status_code == 401
+        assert client.get("/admin").status_code == 401, forged
+    assert security.admin_session_id(later, ADMIN_TOKEN, expires) == sid  # the forger's one tool: the key
     monkeypatch.setattr("app.api.deps.time.time", lambda: expires + 1)
     client.cookies.set(ADMIN_COOKIE, cookie)
-    assert client.get("/admin").status_code == 401
+    assert client.get("/admin").status_code == 401  # expired
     assert security.admin_session_valid(cookie, ADMIN_TOKEN, expires - 1)
+    assert not security.admin_session_valid(cookie, ADMIN_TOKEN, expires)
     assert not security.admin_session_valid(cookie, ADMIN_TOKEN + "-rotated", expires - 1)
+
+
+def test_each_admin_login_has_its_own_session_id():
+    """A later change revokes one login on logout by its id; two logins never share one."""
+    from app.core import security
+
+    first, second = (security.admin_session_cookie(ADMIN_TOKEN, 1_000.0) for _ in range(2))
+    ids = {security.admin_session_id(c, ADMIN_TOKEN, 1_000.0) for c in (first, second)}
+    assert len(ids) == 2 and None not in ids
+    assert security.admin_session_id(first, ADMIN_TOKEN, 1_000.0 + security.ADMIN_SESSION_SECONDS) is None
+    assert security.admin_session_id(first, ADMIN_TOKEN, 1_000.0 + security.ADMIN_SESSION_SECONDS - 1) is not None
 
 
 def test_a_token_in_the_login_url_logs_nobody_in(client):
