@@ -88,7 +88,7 @@ class Projection:
     height: int
 
     @classmethod
-    def of(cls, renderer, width: int, height: int) -> "Projection":
+    def of(cls, renderer, width: int, height: int) -> Projection:
         """The projection of ``renderer``'s scene as last updated (``update_scene``)."""
         import mujoco
 
