@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 #: Packages whose versions are recorded in every summary.json, manifest and report.
@@ -29,9 +31,8 @@ def package_versions(packages: tuple[str, ...] = RECORDED_PACKAGES, *, absent: s
     return versions
 
 
-def check_writable(out) -> None:
+def check_writable(out: str | os.PathLike[str]) -> None:
     """Create ``out`` if needed and prove a file can be written there; ValueError (one line) if not."""
-    import os
     import tempfile
     from pathlib import Path
 
@@ -44,9 +45,8 @@ def check_writable(out) -> None:
         raise ValueError(f"--out {os.fspath(out)!r} is not writable: {e.strerror or e}") from None
 
 
-def write_atomic(path, data: bytes) -> None:
+def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``path`` via a temp file in the same directory and a rename."""
-    import os
     import tempfile
     from pathlib import Path
 
@@ -62,7 +62,7 @@ def write_atomic(path, data: bytes) -> None:
         raise
 
 
-def json_bytes(data) -> bytes:
+def json_bytes(data: object) -> bytes:
     """Deterministic, strict (no NaN) pretty JSON."""
     import json
 
@@ -90,7 +90,7 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     return buffer.getvalue()
 
 
-def load_curves(path) -> dict[str, np.ndarray]:
+def load_curves(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """Every array of a curves.npz, by key."""
     with np.load(path, allow_pickle=False) as npz:
         return {key: npz[key] for key in npz.files}
