@@ -207,34 +207,10 @@ def _fmt(value) -> str:
 
 
 def report_markdown(report: dict) -> str:
-    """The report as Markdown (tables of the JSON's figures)."""
-    lines = ["# Teach-mode report", "", "## Participants", "",
-             "| participant | platform | status | learner | episodes | answers | correct before | correct after "
-             "| keep | invert | add | discard |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for p in report["participants"]:
-        d = p["decisions"]
-        lines.append(f"| {p['participant'][:12]} | {p['platform']} | {p['status']} | {p['learner']} | "
-                     f"{len(p['returns'])} | {p['answers']} | {_fmt(p['share_correct_before'])} | "
-                     f"{_fmt(p['share_correct_after'])} | {d['keep']} | {d['invert']} | {d['add']} | {d['discard']} |")
-    f = report["pooled"]["feedback"]
-    lines += ["", "## Pooled feedback", "",
-              f"- answers: {f['answers']} ({f['good_or_bad']} good or bad)",
-              f"- correct against the true-goal oracle before CLEAR: {_fmt(f['share_correct_before'])} "
-              f"({f['correct_before']} of {f['good_or_bad']})",
-              f"- correct after CLEAR (kept or inverted): {_fmt(f['share_correct_after'])} "
-              f"({f['correct_after']} of {f['kept_or_inverted']})",
-              "- CLEAR's decisions: " + ", ".join(f"{k} {v}" for k, v in f["decisions"].items()),
-              f"- ground truth: {report['ground_truth']}", "",
-              "## Pooled learning curve", "", "![learning curves](learning_curves.png)", "",
-              "## Counterfactual: the same answers as a teacher model", "",
-              f"{report['counterfactual']['runs_per_participant']} runs per participant and learner, "
-              f"{report['counterfactual']['episodes']} episodes each.", "",
-              "| learner | AUC (mean) | 95 % CI |", "|---|---:|---|"]
-    for name, v in report["counterfactual"]["learners"].items():
-        lines.append(f"| {name} | {v['auc_mean']:.1f} | [{v['ci95'][0]:.1f}, {v['ci95'][1]:.1f}] |")
-    lines += ["", "![counterfactual](counterfactual.png)", "", "Assumptions:", ""]
-    lines += [f"- {a}" for a in report["counterfactual"]["assumptions"]]
-    return "\n".join(lines) + "\n"
+    """The report as Markdown (tables of the JSON's figures): templates/teach_report.md.j2 fed ``report``."""
+    from pipeline.markdown import render_markdown
+
+    return render_markdown("teach_report.md.j2", {**report, "fmt": _fmt})
 
 
 def participant_curves_png(report: dict) -> bytes:

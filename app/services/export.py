@@ -20,14 +20,19 @@ import io
 import json
 from collections.abc import Mapping, Sequence
 from datetime import datetime, UTC
+from pathlib import Path
 
 from sqlalchemy import func, select
 
 from app.models import Label, Participant, PlaybackFailure, StudyMeta
 from app.services.participants import as_utc, effective_status, seconds_since
 from app.services.quality import rows_quality
+from pipeline.markdown import render_markdown
 from pipeline.quality import FLAG_MEANINGS, FLAGS
 from pipeline.study import LabelledAction, StudyDefinition
+
+#: The admin pages' templates: the data dictionary's HTML page and its Markdown twin.
+ADMIN_TEMPLATES = Path(__file__).resolve().parents[2] / "templates" / "admin"
 
 LABEL_FIELDS = (
     "participant", "platform", "status", "synthetic", "debug", "clip", "path", "step", "state_x", "state_y",
@@ -401,14 +406,7 @@ def data_dictionary() -> dict[str, list[dict]]:
 
 
 def data_dictionary_markdown() -> str:
-    """The data dictionary as the Markdown page docs/study/data-dictionary.md."""
-    lines = ["# Data dictionary", "",
-             "Every column of the exports, in file order. Generated from `app/services/export.py` "
-             "(`DATA_DICTIONARY`); the server serves the same table at `/admin/export/data-dictionary`. "
-             "CSV files write booleans as `true`/`false` and missing values as empty cells; "
-             "JSON Lines use JSON types and `null`.", ""]
-    for name, title in DICTIONARY_FILES:
-        lines += [f"## {title}", "", "| column | type | meaning |", "|---|---|---|"]
-        lines += [f"| `{c['column']}` | {c['type']} | {c['meaning']} |" for c in data_dictionary()[name]]
-        lines.append("")
-    return "\n".join(lines)
+    """The data dictionary as the Markdown page docs/study/data-dictionary.md (templates/admin/data_dictionary.md.j2,
+    beside the HTML page of the same table)."""
+    return render_markdown("data_dictionary.md.j2", {"files": DICTIONARY_FILES, "dictionary": data_dictionary()},
+                           directory=ADMIN_TEMPLATES)

@@ -1,5 +1,7 @@
 """The teach report's figures on tiny hand-made sessions, and the teach crowd's noise model."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -87,3 +89,29 @@ def test_the_teach_crowd_follows_the_noise_model():
     again = [TeachingParticipant(confused, TASK, (2, 3), 3, i).answer((0, 2), NE) for i in range(5)]
     assert again == [TeachingParticipant(confused, TASK, (2, 3), 3, i).answer((0, 2), NE) for i in range(5)]
     assert all(200 <= ms <= 60_000 for _, ms in again)
+
+
+def template_report(participants: int, assumptions: list[str]) -> dict:
+    """A teach report's dict by hand: every field report.md prints, a missing share among them."""
+    def participant(i: int) -> dict:
+        return {"participant": f"abcdef0123456789{i}", "platform": "synthetic", "status": "completed",
+                "learner": ("clear", "q")[i % 2], "returns": [1.0] * (3 + i), "answers": 10 + i,
+                "share_correct_before": None if i else 0.5, "share_correct_after": 0.123456,
+                "decisions": {"keep": 1 + i, "invert": 2, "add": 3, "discard": 4}}
+
+    return {"participants": [participant(i) for i in range(participants)], "ground_truth": "manhattan",
+            "pooled": {"feedback": {"answers": 20, "good_or_bad": 15, "share_correct_before": 0.6, "correct_before": 9,
+                                    "share_correct_after": None, "correct_after": 0, "kept_or_inverted": 0,
+                                    "decisions": {"keep": 3, "invert": 1, "add": 0, "discard": 2}}},
+            "counterfactual": {"runs_per_participant": 5, "episodes": 40, "assumptions": assumptions,
+                               "learners": {"q": {"auc_mean": 12.345, "ci95": [1.25, 30.0]},
+                                            "clear": {"auc_mean": -3.0, "ci95": [-5.0, -1.05]}}}}
+
+
+def test_report_markdown_is_the_template_fed_the_report_byte_for_byte():
+    # golden/teach_report*.md were written by the hand-built Markdown this template replaced
+    from pipeline.teach_report import report_markdown
+
+    golden = Path(__file__).parent / "golden"
+    assert report_markdown(template_report(2, ["one", "two"])) == (golden / "teach_report.md").read_text()
+    assert report_markdown(template_report(0, [])) == (golden / "teach_report_empty.md").read_text()
