@@ -34,7 +34,7 @@ from app.core.http import (BodyLimitMiddleware, DatabaseSlotsMiddleware, Securit
 from app.core.security import resolve_pseudonym_secret
 from app.services.dashboard import DashboardFigures
 from app.services.limits import SessionStartLimits
-from app.services.stores.base import stores_for
+from app.services.stores import stores_for
 from app.study_media import StudyMedia, find_rendered, load_media_set
 from app.services.study import RunningStudy, record_study
 from app.rendering.atlas import MoveAtlas, find_atlas

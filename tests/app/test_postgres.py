@@ -25,7 +25,8 @@ from app.core.security import token_hash
 from app.main import create_app
 from app.models import Label, LabelEvent, Participant, StudyMeta
 from app.services.labels import RevisionLimit, SessionFinished, Unauthenticated
-from app.services.stores.base import LabelWrite, stores_for
+from app.services.stores import stores_for
+from app.services.stores.base import LabelWrite
 from app.services.stores.postgres import PostgresLabelWriter, postgres_conninfo
 from pipeline.study import load_study
 from app import throwaway_postgres as pg

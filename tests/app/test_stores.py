@@ -20,7 +20,8 @@ from app.core.config import load_settings
 from app.core.db import session_factory
 from app.main import create_app
 from app.services import stores
-from app.services.stores.base import LabelStore, SessionStore, Stores, stores_for
+from app.services.stores import stores_for
+from app.services.stores.base import LabelStore, SessionStore, Stores
 from tests.app.utils.participants import ADMIN_TOKEN, SUBMIT_TO, every_action, mturk_ids
 
 INTERFACES = (SessionStore, LabelStore)

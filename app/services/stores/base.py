@@ -1,4 +1,4 @@
-"""The participant stores' interfaces, the label write they share, and the choice of one per database.
+"""The participant stores' interfaces and the label write they share.
 
 A route parses its request, calls its store and maps the outcome to a status: a body, a
 refusal returned as a value (the label save) or a domain exception (everything else):
@@ -14,9 +14,6 @@ from __future__ import annotations
 import asyncio
 from dataclasses import dataclass
 from typing import Protocol, TypeGuard, runtime_checkable
-
-from sqlalchemy import Engine
-from sqlalchemy.orm import Session, sessionmaker
 
 from app.services.labels import RevisionLimit, SessionFinished, Unauthenticated
 from app.services.study import RunningStudy
@@ -112,26 +109,3 @@ class Stores:
     async def close(self) -> None:
         await self.labels.close()
         await self.sessions.close()
-
-
-def stores_for(engine: Engine, sessions: sessionmaker[Session]) -> Stores:
-    """The stores of ``engine``'s database: a SQLite file or PostgreSQL through psycopg.
-
-    Raises ValueError (one line) for any other database: the participant requests have no
-    other implementation (an in-memory SQLite database is one per connection and loses the
-    migrated tables anyway).
-    """
-    from app.core.db import is_sqlite_file
-
-    if is_sqlite_file(engine):
-        from app.services.stores.sqlite import SQLiteLabelStore, SQLiteSessionStore
-
-        return Stores(SQLiteSessionStore(engine), SQLiteLabelStore(engine))
-    if engine.dialect.name == "postgresql" and engine.dialect.driver == "psycopg":
-        from app.services.stores.postgres import PostgresLabelStore, PostgresSessionStore, postgres_conninfo
-
-        conninfo = postgres_conninfo(engine)
-        return Stores(PostgresSessionStore(conninfo), PostgresLabelStore(conninfo, sessions))
-    shown = engine.url.render_as_string(hide_password=True)
-    raise ValueError(f"database {shown}: the server stores participants in a SQLite file or in PostgreSQL "
-                     "through psycopg (postgresql+psycopg://...)")
