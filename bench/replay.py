@@ -36,7 +36,9 @@ import numpy as np
 from pipeline.baselines import CROWD_KIT_FAILURES, CROWD_RESAMPLES, crowd_kit_answers, default_jobs, vote_table
 from pipeline.crowd import draw_crowd
 from pipeline.pretrain import PretrainConfig, load_classifiers, pretrain, write_pretrained
-from pipeline.replay import replay_decisions, replay_report, select_labels
+from pipeline.replay.decisions import replay_decisions
+from pipeline.replay.inputs import select_labels
+from pipeline.replay.report import replay_report
 from pipeline.study import load_study
 
 

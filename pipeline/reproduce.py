@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
-from pipeline.replay import ground_truth_markdown
+from pipeline.replay.report import ground_truth_markdown
 from pipeline.study import GROUND_TRUTHS, load_study
 from pipeline.task import OFF_GRID
 from pipeline.experiment import CHUNK_RUNS, PAPER_ALGORITHMS, Algorithm, SweepConfig, SweepResult, run_sweep
@@ -499,7 +499,7 @@ def human_study_claim(reading: Reading, config: ReproduceConfig, study=None) -> 
     the verdict of rule (d).
     """
     from pipeline.pretrain import PretrainConfig, pretrain
-    from pipeline.replay import group_summaries, replay_counts
+    from pipeline.replay.decisions import group_summaries, replay_counts
     from pipeline.study import GROUND_TRUTHS, load_study
 
     study = study if study is not None else load_study()

@@ -55,7 +55,7 @@ def rows_from_database(url: str, include_debug: bool, abandon_minutes: int = 30)
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.replay import read_label_file
+    from pipeline.replay.inputs import read_label_file
 
     if args.db is not None:
         rows = rows_from_database(args.db, args.include_debug)

@@ -57,7 +57,8 @@ def replay_to_directory(
     from pipeline.baselines import CROWD_RESAMPLES, MACE_RESTARTS
     from pipeline.outputs import package_versions
     from pipeline.pretrain import load_classifiers
-    from pipeline.replay import full_report, replay_report, rows_digest, select_labels, write_replay
+    from pipeline.replay.inputs import rows_digest, select_labels
+    from pipeline.replay.report import full_report, replay_report, write_replay
     from pipeline.study import check_ground_truth
 
     check_ground_truth(ground_truth)

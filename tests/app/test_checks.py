@@ -12,7 +12,7 @@ from sqlalchemy import select
 from app.services.export import export_label_rows, export_participant_rows
 from app.main import create_app
 from app.models import Participant
-from pipeline.replay import select_labels
+from pipeline.replay.inputs import select_labels
 from pipeline.study import load_study
 from tests.app.utils.participants import admin_headers, label_all, label_each, mturk_ids, start_participant
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,14 +12,9 @@ from hypothesis import strategies as st
 
 from pipeline.clear import ADD, DISCARD, INVERT, KEEP, encode_features
 from pipeline.nb import BatchedMultinomialNB
-from pipeline.replay import (
-    classifier_bootstrap_ci,
-    read_label_file,
-    replay_decisions,
-    replay_markdown,
-    replay_report,
-    select_labels,
-)
+from pipeline.replay.decisions import classifier_bootstrap_ci, replay_decisions
+from pipeline.replay.inputs import read_label_file, select_labels
+from pipeline.replay.report import replay_markdown, replay_report
 from pipeline.stats import bootstrap_mean_ci
 from pipeline.study import load_study
 
@@ -258,7 +254,7 @@ def test_encoding_of_the_study_actions_is_what_the_engine_trains_on():
 
 
 def test_ground_truth_table_says_8_of_12_for_the_paper():
-    from pipeline.replay import ground_truth_markdown
+    from pipeline.replay.report import ground_truth_markdown
 
     table = ground_truth_markdown(STUDY)
     assert "right on 8 of 12" in table
@@ -357,7 +353,7 @@ def random_classifiers(seed: int, n: int = 6) -> ByActionClassifiers:
 
 def clear_figures(classifiers, rows, ground_truth="manhattan") -> tuple:
     """(discard rate, kept-or-inverted rate, accuracy after) exactly as replay_report computes them."""
-    from pipeline.replay import group_summaries, replay_counts
+    from pipeline.replay.decisions import group_summaries, replay_counts
 
     labels = select_labels(rows, STUDY)
     actions = STUDY.labelled_actions(ground_truth)
@@ -451,3 +447,16 @@ def test_a_crowd_kit_fit_that_breaks_down_is_reported_not_raised(monkeypatch):
     entry = baselines.crowd_kit_baseline("mace", votes, np.array([True, False]), ["0.0", "0.1"], ["a", "b"], 0, 5)
     assert entry["accuracy"] is None and entry["ci95"] == [None, None] and entry["answers"] == 0
     assert entry["error"] == "crowd-kit could not fit this data: ValueError: Encountered all NA values"
+
+
+def test_replay_markdown_is_the_template_fed_the_report_byte_for_byte():
+    # golden/replay.md was written by the hand-built Markdown the template replaced, from this report
+    classifiers = random_classifiers(11)
+    rows = export_rows("A", [True] * 12) + [dict(r, label="not_sure") if r["clip"] == 0 else r
+                                            for r in export_rows("B", [False] * 12)]
+    report = replay_report(classifiers, select_labels(rows, STUDY), STUDY, STUDY.grid_size, "onehot",
+                           n_resamples=100, crowd_resamples=0)
+    report["inputs"] = {"labels": "labels.csv", "classifiers": "pretrained/"}
+    golden = Path(__file__).parent / "golden" / "replay.md"
+    assert replay_markdown(report, STUDY) == golden.read_text()
+    assert not report["label_independent"]["holds"]  # the template's other branch, also golden

@@ -32,7 +32,7 @@ from app.services.replay import (
     summary_line,
 )
 from pipeline.baselines import BASELINE_NAMES, BASELINES
-from pipeline.replay import REPLAY_FILES
+from pipeline.replay.report import REPLAY_FILES
 
 router = APIRouter(prefix="/admin/replay", tags=["replay"], dependencies=[Depends(require_admin)], responses={401: {}})
 
