@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse
@@ -13,7 +13,7 @@ from markupsafe import Markup
 from pydantic import ValidationError
 
 from app.api.asgi import read_body, replay_receive, send_json, token_and_content_type
-from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, require_admin, templates
+from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, require_admin
 from app.api.schemas import CompleteOut, TeachAnswerIn, TeachStateOut
 from app.core.db import SessionDep
 from app.core.outputs import TEACH_REPORT_SUBDIR, latest_output_dir
@@ -31,14 +31,14 @@ class TeachRoute(APIRoute):
     bytes: strict, exactly what FastAPI's validation of that one schema accepts) is saved
     here through the app's label store (``app.state.stores.labels``), with the statuses and
     details the endpoint gives (:func:`answered`); anything else (a body that fails
-    validation, an over-long token, every other teach endpoint, a study not in the teach
-    mode) goes to FastAPI's own handler, so errors and the OpenAPI schema stay FastAPI's.
+    validation, an over-long token, every other teach endpoint) goes to FastAPI's own
+    handler, so errors and the OpenAPI schema stay FastAPI's.
     """
 
     async def handle(self, scope, receive, send) -> None:
         state = scope["app"].state
-        rt = getattr(state, "teach_runtime", None)
-        if (self.name, scope["method"]) != ("answer", "POST") or rt is None:
+        rt = state.runtime  # app.modes.teach's runtime: this router is mounted in teach studies only
+        if (self.name, scope["method"]) != ("answer", "POST"):
             return await super().handle(scope, receive, send)
         token, content_type = token_and_content_type(scope)
         body, interrupted = await read_body(receive)
@@ -67,10 +67,8 @@ router = APIRouter(prefix="/api/teach", tags=["teach"], route_class=TeachRoute)
 
 
 async def get_teach_runtime(request: Request) -> TeachRuntime:
-    runtime = getattr(request.app.state, "teach_runtime", None)
-    if runtime is None:
-        raise HTTPException(status_code=404, detail="this study is not in the teach mode")
-    return runtime
+    """The running teach study's runtime (app.modes.teach mounts these routers in teach studies only)."""
+    return request.app.state.runtime
 
 
 TeachRuntimeDep = Annotated[TeachRuntime, Depends(get_teach_runtime)]
@@ -81,13 +79,13 @@ def _conflict(e: Exception) -> HTTPException:
     return HTTPException(status_code=409, detail=str(e))
 
 
-@router.post("/session", response_model=TeachStateOut, responses={401: {}, 404: {}})
+@router.post("/session", response_model=TeachStateOut, responses={401: {}})
 def begin(who: CurrentParticipantDep, db: SessionDep, rt: TeachRuntimeDep) -> dict:
     """Create the participant's learner (once; again returns the same one) and show the first move."""
     return service.begin(db, rt, who)
 
 
-@router.get("/session", response_model=TeachStateOut, responses={401: {}, 404: {}, 409: {}})
+@router.get("/session", response_model=TeachStateOut, responses={401: {}, 409: {}})
 def read(who: CurrentParticipantDep, db: SessionDep, rt: TeachRuntimeDep) -> dict:
     """The move to answer now, progress and the returns so far (a reload resumes here)."""
     try:
@@ -97,7 +95,7 @@ def read(who: CurrentParticipantDep, db: SessionDep, rt: TeachRuntimeDep) -> dic
 
 
 @router.post("/answer", response_model=None,
-             responses={200: {"model": TeachStateOut}, 401: {}, 404: {}, 409: {}, 422: {}})
+             responses={200: {"model": TeachStateOut}, 401: {}, 409: {}, 422: {}})
 async def answer(body: TeachAnswerIn, request: Request, rt: TeachRuntimeDep,
                  x_session_token: SessionToken = None) -> JSONResponse:
     """Answer the current move: 200 only once the answer is committed. 409 for another step.
@@ -109,7 +107,7 @@ async def answer(body: TeachAnswerIn, request: Request, rt: TeachRuntimeDep,
     return JSONResponse(out, status_code=status)
 
 
-@router.post("/complete", response_model=CompleteOut, responses={401: {}, 404: {}, 409: {}})
+@router.post("/complete", response_model=CompleteOut, responses={401: {}, 409: {}})
 def complete(who: CurrentParticipantDep, db: SessionDep, rt: TeachRuntimeDep) -> dict:
     """409 until every taught episode is answered; then the completion code and how to submit."""
     try:
@@ -137,14 +135,12 @@ def latest_report_file(request: Request, name: str) -> FileResponse:
     return FileResponse(directory / name)
 
 
-def teach_panel(request: Request, include_debug: bool) -> dict | None:
-    """What templates/admin/_teach.html shows; None when the study is not in the teach mode."""
-    if getattr(request.app.state, "teach_runtime", None) is None:
-        return None
+def teach_panel(request: Request, include_debug: bool) -> dict:
+    """What templates/admin/_teach.html shows: every session's returns and the latest teach report."""
     with request.app.state.sessionmaker() as db:
         rows = service.dashboard_sessions(db, include_debug)
     # the sparklines are built from numbers only (app.services.teach.returns_sparkline)
-    panel = {"sessions": [{**row, "svg": Markup(row["svg"])} for row in rows], "latest": None}
+    panel: dict[str, Any] = {"sessions": [{**row, "svg": Markup(row["svg"])} for row in rows], "latest": None}
     directory = _latest_report(request)
     if directory is not None:
         try:
@@ -156,5 +152,3 @@ def teach_panel(request: Request, include_debug: bool) -> dict | None:
                            "files": [(name, f"/admin/teach/report/{name}") for name in REPORT_FILES]}
     return panel
 
-
-templates.env.globals["teach_panel"] = teach_panel
