@@ -60,7 +60,7 @@ class Page:
     """The participant page ``/study`` shows for a mode.
 
     ``config(rs, runtime)`` is the mode's part of the page's JSON config; the route adds
-    the platform and its IDs, the same for every mode.
+    who the participant is (the platform record's ``page_identity``), the same for every mode.
     """
 
     template: str
