@@ -117,7 +117,7 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.mount("/media", StaticFiles(directory=media.directory), name="media")
-    if mode.render is not None:
+    if mode.render is not None and assets is not None:  # found above, or create_app refused
         app.mount(mode.render.url, StaticFiles(directory=assets.directory), name=mode.render.url.strip("/"))
     return app
 

@@ -8,6 +8,7 @@ the commands then ask the record. A new mode is a module beside these and one en
 from __future__ import annotations
 
 from starlette.routing import Match
+from starlette.types import Scope
 
 from app.modes.base import StudyMode
 from app.modes.label import LABEL
@@ -23,7 +24,7 @@ def mode_of(study: StudyDefinition) -> StudyMode:
     return MODES[study.mode]
 
 
-def mode_serving(scope: dict) -> StudyMode | None:
+def mode_serving(scope: Scope) -> StudyMode | None:
     """The mode whose own routers serve this request's path (with any method), or None.
 
     For the 404 of a request to another mode's endpoint, which names both modes.
