@@ -34,7 +34,7 @@ from app.core.http import (BodyLimitMiddleware, DatabaseSlotsMiddleware, Securit
 from app.core.security import resolve_pseudonym_secret
 from app.services.dashboard import DashboardFigures
 from app.services.limits import SessionStartLimits
-from app.services.stores.base import stores_for
+from app.services.stores import stores_for
 from app.study_media import StudyMedia, find_rendered, load_media_set
 from app.services.study import RunningStudy, record_study
 from app.modes import mode_of, mode_serving
@@ -118,8 +118,7 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.mount("/media", StaticFiles(directory=media.directory), name="media")
-    if mode.render is not None:
-        assert assets is not None  # found above, or the app was refused
+    if mode.render is not None and assets is not None:  # found above, or create_app refused
         app.mount(mode.render.url, StaticFiles(directory=assets.directory), name=mode.render.url.strip("/"))
     return app
 
