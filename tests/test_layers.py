@@ -19,7 +19,7 @@ SOURCE_DIRS = ("app", "pipeline", "bench", "migrations", "tests", "docs")
 #: The layers of ``app``, lowest first: a module imports only from its own unit or a lower one.
 #: app.platforms, the registry of crowd platforms, is data every layer reads (core's headers too).
 APP_LAYERS = ("app.platforms", "app.core", "app.models", "app.study_media", "app.rendering", "app.services", "app.api",
-              "app.main", "app.commands", "app.cli")
+              "app.modes", "app.main", "app.commands", "app.cli")
 #: The client side: synthetic participants, a server in a subprocess, a throwaway PostgreSQL.
 #: They speak to the server over HTTP (or start it) and import none of it.
 CLIENT_MODULES = ("app.crowd_client", "app.live_server", "app.throwaway_postgres")
