@@ -23,12 +23,20 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pipeline.clear import CLEARConfig
 from pipeline.outputs import json_bytes, load_curves, npz_bytes, package_versions, write_atomic
 from pipeline.placements import paper_placements, placement_label
+
+if TYPE_CHECKING:
+    from joblib import parallel_config
+
+    from pipeline.engine import AgentSpec
+    from pipeline.task import ReachTask
 
 
 #: The paper's algorithms, in the order of Fig. 4's legends: Q, CLEAR, PS with five C.
@@ -158,7 +166,7 @@ class SweepConfig:
     def parsed_algorithms(self) -> tuple[Algorithm, ...]:
         return parse_algorithms(self.algorithms, self.clear)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict of every field (placements as [x, y] lists)."""
         d = dataclasses.asdict(self)
         d["placements"] = [list(p) for p in self.placements]
@@ -211,11 +219,11 @@ def chunk_sizes(runs: int, chunk_runs: int) -> list[int]:
     return sizes + [runs % chunk_runs] if runs % chunk_runs else sizes
 
 
-def make_task(config: SweepConfig, placement: tuple[int, int]):
+def make_task(config: SweepConfig, placement: tuple[int, int]) -> ReachTask:
     """The paper's reaching task on ``config.grid`` with the distractor at ``placement``."""
     from pipeline.task import ReachTask
 
-    return ReachTask(grid=config.grid, distractor=tuple(placement), end_at_goal=config.end_at_goal,
+    return ReachTask(grid=config.grid, distractor=(placement[0], placement[1]), end_at_goal=config.end_at_goal,
                      off_grid=config.off_grid)
 
 
@@ -226,7 +234,7 @@ def sweep_p_star(config: SweepConfig, placement: tuple[int, int]) -> float:
     return static_p_star(make_task(config, placement))
 
 
-def _agent(config: SweepConfig, algorithm: Algorithm, p_star: float):
+def _agent(config: SweepConfig, algorithm: Algorithm, p_star: float) -> AgentSpec:
     from pipeline.engine import AgentSpec
 
     if algorithm.kind == "q":
@@ -234,7 +242,9 @@ def _agent(config: SweepConfig, algorithm: Algorithm, p_star: float):
     if algorithm.kind == "clear":
         # the engine takes CLEAR's C from clear.C
         return AgentSpec(kind="clear", clear=algorithm.clear if algorithm.clear is not None else config.clear)
-    return AgentSpec(kind="ps", C=float(p_star if algorithm.needs_p_star else algorithm.C))
+    trust = p_star if algorithm.needs_p_star else algorithm.C
+    assert trust is not None  # parse_algorithms gives every ps-<C> its C
+    return AgentSpec(kind="ps", C=float(trust))
 
 
 def run_chunk(config: SweepConfig, chunk: _Chunk) -> tuple[_Chunk, np.ndarray, np.ndarray]:
@@ -260,7 +270,8 @@ def run_chunk(config: SweepConfig, chunk: _Chunk) -> tuple[_Chunk, np.ndarray, n
     return chunk, np.asarray(result.returns, dtype=np.float64), counts.astype(np.int64)
 
 
-def _parallel_results(config: SweepConfig, chunks: list[_Chunk], jobs: int, backend: str) -> Iterator[tuple]:
+def _parallel_results(config: SweepConfig, chunks: list[_Chunk], jobs: int,
+                      backend: str) -> Iterator[tuple[_Chunk, np.ndarray, np.ndarray]]:
     """Results of ``run_chunk`` for every chunk, in completion order."""
     from joblib import Parallel, delayed, parallel_config
 
@@ -272,7 +283,7 @@ def _parallel_results(config: SweepConfig, chunks: list[_Chunk], jobs: int, back
         yield from Parallel(return_as="generator_unordered")(delayed(run_chunk)(config, c) for c in chunks)
 
 
-def _cluster_backend(backend: str, jobs: int):
+def _cluster_backend(backend: str, jobs: int) -> parallel_config:
     """A joblib parallel_config that sends chunks to an existing Dask or Ray cluster.
 
     Dask: the current ``distributed.Client`` if one exists, else a new client to
@@ -291,7 +302,7 @@ def _cluster_backend(backend: str, jobs: int):
         try:
             distributed.get_client()
         except ValueError:
-            distributed.Client()  # becomes the default client joblib's dask backend uses
+            distributed.Client()  # type: ignore[no-untyped-call]  # becomes the default client joblib's dask backend uses
         return parallel_config(backend="dask", n_jobs=-1 if jobs == 1 else jobs)
     import ray
     from ray.util.joblib import register_ray
@@ -371,7 +382,7 @@ def run_sweep(
     return SweepResult(config, returns_by_cell, C_by_cell, p_star, p_star_measured, feedback)
 
 
-def feedback_accuracy(counts: np.ndarray) -> dict:
+def feedback_accuracy(counts: np.ndarray) -> dict[str, Any]:
     """Per run and pooled, the share of feedback that agrees with the true-goal oracle.
 
     ``counts``: ``(4, runs)`` as :attr:`SweepResult.feedback`. ``learner``: of the
@@ -380,7 +391,7 @@ def feedback_accuracy(counts: np.ndarray) -> dict:
     of the raw signals the teacher gave in the same runs. ``runs`` lists each run's
     share (None where a run had none), ``pooled`` is over all runs' counts.
     """
-    def share(agree: np.ndarray, total: np.ndarray) -> dict:
+    def share(agree: np.ndarray, total: np.ndarray) -> dict[str, Any]:
         runs = [float(a / t) if t else None for a, t in zip(agree, total)]
         defined = [r for r in runs if r is not None]
         return {"pooled": float(agree.sum() / total.sum()) if total.sum() else None,
@@ -409,7 +420,7 @@ def _cell_seed(root: int, placement: tuple[int, int], algorithm: str) -> int:
     return int(ss.generate_state(1)[0])
 
 
-def summarise(result: SweepResult, versions: dict[str, str] | None = None) -> dict:
+def summarise(result: SweepResult, versions: dict[str, str] | None = None) -> dict[str, Any]:
     """The content of summary.json: config, versions, per-cell AUC stats, per-placement tests.
 
     ``results`` has one entry per placement × algorithm; ``auc_mean`` is the
@@ -459,7 +470,7 @@ def summarise(result: SweepResult, versions: dict[str, str] | None = None) -> di
 
 
 
-def write_outputs(result: SweepResult, out, versions: dict[str, str] | None = None) -> dict:
+def write_outputs(result: SweepResult, out: str | Path, versions: dict[str, str] | None = None) -> dict[str, Any]:
     """Write summary.json, table1.md, table1.csv, curves.npz and one fig4 PNG per placement.
 
     Every file is written atomically; summary.json is written last, so its

@@ -29,11 +29,15 @@ import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.clear import CLEARConfig
 from pipeline.study import StudyDefinition
+
+if TYPE_CHECKING:
+    from pipeline.nb import BatchedMultinomialNB
 
 MANIFEST_FORMAT = "clear-study-classifiers/1"
 
@@ -105,8 +109,8 @@ class Pretrained:
     """The result of :func:`pretrain`: R classifiers and the learning curves."""
 
     config: PretrainConfig
-    classifiers: object
-    """pipeline.nb.BatchedMultinomialNB with R models"""
+    classifiers: BatchedMultinomialNB
+    """R models"""
     curves: dict[str, np.ndarray]
     """algorithm name (``clear``, ``q``, ``ps-<C>``) -> returns ``(R, episodes)``"""
     p_star: float
@@ -223,8 +227,8 @@ def write_pretrained(result: Pretrained, study: StudyDefinition, out: str | Path
 class LoadedClassifiers:
     """Classifiers read back by :func:`load_classifiers`."""
 
-    classifiers: object
-    """pipeline.nb.BatchedMultinomialNB; ``.to_sklearn(r)`` gives sklearn's MultinomialNB"""
+    classifiers: BatchedMultinomialNB
+    """``.to_sklearn(r)`` gives sklearn's MultinomialNB"""
     manifest: dict
     study: StudyDefinition
     """the study the classifiers were pretrained on (its ground truth is used by replay)"""

@@ -39,12 +39,13 @@ import dataclasses
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
 from pipeline.replay.report import ground_truth_markdown
-from pipeline.study import GROUND_TRUTHS, load_study
+from pipeline.study import GROUND_TRUTHS, StudyDefinition, load_study
 from pipeline.task import OFF_GRID
 from pipeline.experiment import CHUNK_RUNS, PAPER_ALGORITHMS, Algorithm, SweepConfig, SweepResult, run_sweep
 from pipeline.placements import PAPER_PLACEMENTS, paper_placements, parse_cell, placement_label
@@ -164,7 +165,7 @@ def readings(held: dict[str, str] | None = None) -> list[Reading]:
     clear_held = {k: v for k, v in held.items() if k != "off_grid"}
     off_grid = held.get("off_grid", OFF_GRID[0])
 
-    def make(kind: str, options: dict, **task) -> Reading:
+    def make(kind: str, options: dict[str, Any], **task: Any) -> Reading:
         clear = CLEARConfig(**{**options, **clear_held})
         task_off_grid = held.get("off_grid", task.pop("off_grid", off_grid))
         name = task.pop("name", None) or interpretation_name(clear, task_off_grid)
@@ -249,14 +250,14 @@ def significant(p: float | None) -> bool:
     return p is not None and p < ALPHA
 
 
-def placement_stats(aucs: dict[str, np.ndarray], C: dict[str, float | None], seed: int) -> dict:
+def placement_stats(aucs: dict[str, np.ndarray], C: dict[str, float | None], seed: int) -> dict[str, Any]:
     """AUC statistics of one placement: per algorithm mean and CI, ANOVA, Tukey, PS-min/PS-max.
 
     ``aucs`` maps each algorithm name to its ``(runs,)`` AUCs.
     """
     from pipeline.stats import anova_p, bootstrap_mean_ci, tukey_pairs
 
-    algorithms = {}
+    algorithms: dict[str, dict[str, Any]] = {}
     for i, (name, values) in enumerate(aucs.items()):
         lo, hi = bootstrap_mean_ci(values, seed + i)
         algorithms[name] = {"C": C[name], "auc_mean": float(values.mean()), "auc_ci95": [lo, hi]}
@@ -270,15 +271,15 @@ def placement_stats(aucs: dict[str, np.ndarray], C: dict[str, float | None], see
     }
 
 
-def evaluate_claims(placements: dict[str, dict]) -> dict:
+def evaluate_claims(placements: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Verdicts of claims (a), (b), (c1), (c2), (c) from per-placement stats.
 
     ``placements`` maps a paper placement name (``"N-1,0"``) to :func:`placement_stats`.
     Each claim gives ``holds`` and per-placement ``checks`` with the numbers used.
     """
 
-    def mean(stats: dict, name: str) -> float:
-        return stats["algorithms"][name]["auc_mean"]
+    def mean(stats: dict[str, Any], name: str) -> float:
+        return float(stats["algorithms"][name]["auc_mean"])
 
     a_checks, b_checks, c1_checks, c2_checks = [], [], [], []
     for name, s in placements.items():
@@ -308,7 +309,7 @@ def evaluate_claims(placements: dict[str, dict]) -> dict:
     return claims
 
 
-def symmetry(aucs: dict[str, dict[str, np.ndarray]]) -> list[dict]:
+def symmetry(aucs: dict[str, dict[str, np.ndarray]]) -> list[dict[str, Any]]:
     """Mirror-placement comparison per algorithm: Welch t-test of the AUCs.
 
     ``aucs[placement_name][algorithm]`` is ``(runs,)``. ``agree`` is p ≥ α.
@@ -325,7 +326,7 @@ def symmetry(aucs: dict[str, dict[str, np.ndarray]]) -> list[dict]:
     return rows
 
 
-def paper_symmetry() -> list[dict]:
+def paper_symmetry() -> list[dict[str, Any]]:
     """The same mirror pairs in the paper's Table I: the ratio of each column's values."""
     index = {name: i for i, name in enumerate(PAPER_PLACEMENTS)}
     return [
@@ -336,7 +337,7 @@ def paper_symmetry() -> list[dict]:
     ]
 
 
-def paper_claims() -> dict:
+def paper_claims() -> dict[str, Any]:
     """Claims (a) and (c2) re-checked on Table I's own means (the paper gives no CIs)."""
     index = {name: i for i, name in enumerate(PAPER_PLACEMENTS)}
     t = PAPER_TABLE1
@@ -366,7 +367,7 @@ def optimal_expected_return(grid: int, distractor: tuple[int, int]) -> float:
     return float(best.mean())
 
 
-def paper_inconsistencies(grid: int = 15, episodes: int = 750) -> list[dict]:
+def paper_inconsistencies(grid: int = 15, episodes: int = 750) -> list[dict[str, Any]]:
     """Inconsistencies of the paper's Table I under its stated setup, each with its arithmetic (all computed)."""
     steps = 2 * grid
     loose = episodes * steps * 10
@@ -434,14 +435,14 @@ def _aucs(result: SweepResult, names: tuple[str, ...]) -> dict[str, dict[str, np
     }
 
 
-def task_key(reading: Reading) -> tuple:
+def task_key(reading: Reading) -> tuple[str, bool, float]:
     """What a reading's Q-learning and Policy Shaping runs depend on: the task and the teacher."""
     return (reading.off_grid, reading.end_at_goal, reading.feedback_rate)
 
 
 def sweep_groups(all_readings: list[Reading]) -> list[list[Reading]]:
     """Readings grouped by :func:`task_key`, in order of first appearance."""
-    groups: dict[tuple, list[Reading]] = {}
+    groups: dict[tuple[str, bool, float], list[Reading]] = {}
     for reading in all_readings:
         groups.setdefault(task_key(reading), []).append(reading)
     return list(groups.values())
@@ -484,7 +485,7 @@ PAPER_ACCURACY_BEFORE = 0.575
 PAPER_ACCURACY_AFTER = 0.65
 
 
-def human_study_claim(reading: Reading, config: ReproduceConfig, study=None) -> dict:
+def human_study_claim(reading: Reading, config: ReproduceConfig, study: StudyDefinition | None = None) -> dict[str, Any]:
     """Claim (d) under one reading: pretrain CLEAR on the study's task, replay its labelled actions.
 
     ``config.runs`` classifiers are pretrained for ``config.episodes`` episodes (the paper:
@@ -535,7 +536,7 @@ def human_study_claim(reading: Reading, config: ReproduceConfig, study=None) -> 
     return {"pretrain": pretrain_config.to_dict(), "study": study.id, "ground_truths": by_truth}
 
 
-def _clear_feedback(result: SweepResult, cell) -> dict:
+def _clear_feedback(result: SweepResult, cell: tuple[int, int]) -> dict[str, Any]:
     """CLEAR's feedback accuracy at one placement: its output's and the teacher's (pooled over runs)."""
     from pipeline.experiment import feedback_accuracy
 
@@ -548,8 +549,8 @@ def run_reproduction(
     jobs: int = 1,
     backend: str = "loky",
     progress: Callable[[int], None] | None = None,
-    on_default_sweep: Callable[[SweepResult], None] | None = None,
-) -> dict:
+    on_default_sweep: Callable[[SweepResult], object] | None = None,
+) -> dict[str, Any]:
     """Run every reading and return the report's evidence (JSON-ready).
 
     ``on_default_sweep`` receives the default reading's full sweep (to save
@@ -570,7 +571,7 @@ def run_reproduction(
     human = {r.name: human_study_claim(r, config, study) for r in all_readings}
 
     report_readings = []
-    default_aucs = None
+    default_aucs: dict[str, dict[str, np.ndarray]] | None = None
     for reading in all_readings:
         result = results[reading.name]
         aucs = _aucs(result, PAPER_ALGORITHMS)
@@ -593,6 +594,7 @@ def run_reproduction(
             "placements": stats, "claims": claims,
         })
 
+    assert default_aucs is not None  # the default reading is one of all_readings
     return {
         "config": dataclasses.asdict(config),
         "alpha": ALPHA,
@@ -613,7 +615,7 @@ def run_reproduction(
 CLAIM_KEYS: tuple[str, ...] = ("a", "b", "c1", "c2")
 
 
-def claims_held(reading: dict) -> int:
+def claims_held(reading: dict[str, Any]) -> int:
     return sum(reading["claims"][k]["holds"] for k in CLAIM_KEYS)
 
 
@@ -642,7 +644,7 @@ def _pct(value: float | None) -> str:
     return "—" if value is None else f"{value:.1%}"
 
 
-def _pct_ci(ci: list) -> str:
+def _pct_ci(ci: list[float | None]) -> str:
     return "[n/a]" if ci[0] is None else f"[{ci[0]:.1%}, {ci[1]:.1%}]"
 
 
@@ -661,7 +663,7 @@ DEFAULT_REASONS: dict[str, str] = {
 }
 
 
-def conclusion(r: dict) -> str:
+def conclusion(r: dict[str, Any]) -> str:
     """One reading's result in plain words (simulation and human study), from its evidence."""
     placements = list(r["placements"].values())
     below = [s for s in placements if s["algorithms"]["clear"]["auc_mean"] < s["algorithms"]["q"]["auc_mean"]]
@@ -700,7 +702,7 @@ CLAIM_TEXT: dict[str, str] = {
 }
 
 
-def markdown_context(evidence: dict, versions: dict[str, str], command: str) -> dict:
+def markdown_context(evidence: dict[str, Any], versions: dict[str, str], command: str) -> dict[str, Any]:
     """What templates/reproduction.md.j2 is fed: the evidence, plus the lists its verdicts quote (the
     readings under which each claim holds; CLEAR's AUC over Q's per reading × placement; PS-max's over
     PS-min's per placement of the default reading) and the formatting functions it calls."""
@@ -727,7 +729,7 @@ def markdown_context(evidence: dict, versions: dict[str, str], command: str) -> 
     }
 
 
-def render_markdown(evidence: dict, versions: dict[str, str], command: str) -> str:
+def render_markdown(evidence: dict[str, Any], versions: dict[str, str], command: str) -> str:
     """REPRODUCTION.md from the evidence of :func:`run_reproduction` (deterministic text):
     templates/reproduction.md.j2 fed :func:`markdown_context`."""
     from pipeline.markdown import render_markdown as render

@@ -63,8 +63,8 @@ def run(args: argparse.Namespace) -> int:
         clear=clear_config_from(args),
     )
     settings = load_settings() if args.out is None or args.study is None else None
-    study = load_study(args.study if args.study is not None else settings.STUDY_FILE)
-    out = Path(args.out) if args.out is not None else settings.DATA_DIR / CLASSIFIERS_SUBDIR
+    study = load_study(settings.STUDY_FILE if settings is not None and args.study is None else args.study)
+    out = settings.DATA_DIR / CLASSIFIERS_SUBDIR if settings is not None and args.out is None else Path(args.out)
     from pipeline.outputs import check_writable
 
     check_writable(out)  # fail before the run, not after it

@@ -56,11 +56,12 @@ def run(args: argparse.Namespace) -> int:
     if args.placeholder_videos:
         media = write_placeholder_media(study, media_root)
     elif args.no_render:
-        media = (load_media_set(study, settings.MEDIA_SET) if settings.MEDIA_SET is not None
+        found = (load_media_set(study, settings.MEDIA_SET) if settings.MEDIA_SET is not None
                  else find_rendered(study, media_root))
-        if media is None:
+        if found is None:
             raise ValueError(f"--no-render: no rendered videos for study {study.id!r} under {media_root}; "
                              "run `clear-study render` first")
+        media = found
     else:
         try:
             from app.rendering import ensure_rendered
@@ -93,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     # Each worker builds its own app from the environment (create_app() with no arguments),
     # so what this process decided is handed on there: the study file, the media directory,
     # the development admin token, and this process's id (the workers exit when it dies).
+    assert settings.ADMIN_TOKEN is not None  # generated above when missing
     os.environ.update({"STUDY_FILE": str(settings.STUDY_FILE or ""), "MEDIA_SET": str(media.directory),
                        "ADMIN_TOKEN": settings.ADMIN_TOKEN, MASTER_PID_ENV: str(os.getpid())})
     if settings.STUDY_FILE is None:

@@ -19,9 +19,10 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
-from sqlalchemy import select, text
+from sqlalchemy import Table, select, text
 from sqlalchemy.orm import Session
 
 from app.core.db import write_transaction
@@ -160,8 +161,8 @@ def _live_from_stored(rt: TeachRuntime, participant_id: int, plan: dict, seed: i
 
 #: prebuilt: these run on every answer (the ORM's unit of work cost more than the learner's step)
 _COUNT_ANSWERS = text("SELECT count(*) FROM teach_feedback WHERE participant_id = :participant_id")
-_INSERT_FEEDBACK = TeachFeedback.__table__.insert()
-_INSERT_EPISODE = TeachEpisode.__table__.insert()
+_INSERT_FEEDBACK = cast(Table, TeachFeedback.__table__).insert()  # a declarative model's __table__ is a Table
+_INSERT_EPISODE = cast(Table, TeachEpisode.__table__).insert()
 
 
 def _load_live(db: Session, rt: TeachRuntime, participant_id: int) -> _Live | None:
@@ -211,6 +212,7 @@ def answer(db: Session, rt: TeachRuntime, who: CurrentParticipant, episode: int,
         try:
             with write_transaction(db):
                 live = _load_live(db, rt, who.id)  # rebuilt if another process answered meanwhile
+                assert live is not None  # loaded above, and a learner is never deleted
                 learner = live.learner
                 if (episode, step) != (learner.episode_, learner.step_) or learner.done_:
                     stored = db.execute(select(TeachFeedback.answer).where(
@@ -307,7 +309,7 @@ def complete(db: Session, rt: TeachRuntime, who: CurrentParticipant) -> dict:
         done = 0 if live is None else live.answered
         raise TeachConflict(f"{done} of {rt.plan.taught * rt.plan.task.n_steps} moves are answered; answer them all first")
     with write_transaction(db):
-        p = db.get(Participant, who.id)
+        p = db.get_one(Participant, who.id)
         p.outcome = p.outcome or "completed"  # teach mode has no catch trials: the checks cannot fail
         p.completion_code = p.completion_code or completion_code_of(rt.rs, p.platform, p.pseudonym, p.outcome)
         if p.status == "started":

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from pipeline.stats import bootstrap_weights, distinct_rows, nan_quantiles, ratio
 
+if TYPE_CHECKING:
+    from pipeline.nb import BatchedMultinomialNB
 
 
 #: Per group and classifier, in this order (last axis of :attr:`GroupCounts.after`).
@@ -20,7 +24,7 @@ BOOTSTRAP_RESAMPLES = 2_000
 
 
 def replay_decisions(
-    classifiers, states: np.ndarray, actions: np.ndarray, deltas: np.ndarray, grid: int, features: str,
+    classifiers: BatchedMultinomialNB, states: np.ndarray, actions: np.ndarray, deltas: np.ndarray, grid: int, features: str,
     prediction: str = "argmax", seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """CLEAR's decision and returned feedback for every classifier and label.
@@ -38,7 +42,8 @@ def replay_decisions(
     return codes[:, inverse], feedback[:, inverse]
 
 
-def _combinations(states, actions, deltas, *extra) -> tuple[np.ndarray, np.ndarray]:
+def _combinations(states: npt.ArrayLike, actions: npt.ArrayLike, deltas: npt.ArrayLike,
+                  *extra: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Distinct rows of ``(x, y, action, delta, *extra)`` (m, 4+) and each label's row index (n,).
 
     The rows are packed into one integer key (mixed radix over each column's range), so
@@ -56,7 +61,7 @@ def _combinations(states, actions, deltas, *extra) -> tuple[np.ndarray, np.ndarr
     return table[first], inverse.reshape(-1)
 
 
-def _combination_decisions(classifiers, combos: np.ndarray, grid: int, features: str,
+def _combination_decisions(classifiers: BatchedMultinomialNB, combos: np.ndarray, grid: int, features: str,
                            prediction: str = "argmax", seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Decision codes and feedback ``(R, m)`` of each classifier for each row of ``combos``.
 
@@ -98,7 +103,7 @@ class GroupCounts:
 
 
 def replay_counts(
-    classifiers,
+    classifiers: BatchedMultinomialNB,
     states: np.ndarray,
     actions: np.ndarray,
     deltas: np.ndarray,
@@ -220,7 +225,7 @@ def classifier_range(after: np.ndarray, confidence: float = 0.95) -> tuple[np.nd
     return q[0].T, q[1].T
 
 
-def group_summaries(counts: GroupCounts, seed: int, n_resamples: int = BOOTSTRAP_RESAMPLES) -> list[dict]:
+def group_summaries(counts: GroupCounts, seed: int, n_resamples: int = BOOTSTRAP_RESAMPLES) -> list[dict[str, Any]]:
     """JSON-ready summary of every group: counts, rates, accuracies and their intervals."""
     pooled = counts.after.sum(axis=1)  # (G, 6)
     stats = _statistics(pooled.T.astype(np.float64)).T  # (G, 7)
@@ -230,21 +235,22 @@ def group_summaries(counts: GroupCounts, seed: int, n_resamples: int = BOOTSTRAP
     ci_low, ci_high = (a[which] for a in classifier_bootstrap_ci(counts.after[first], seed, n_resamples))
     range_low, range_high = (a[which] for a in classifier_range(counts.after[first]))
     before = _json_rows(ratio(counts.before[:, 1], counts.before[:, 0])[:, None])
-    stats, ci_low, ci_high, range_low, range_high = map(_json_rows, (stats, ci_low, ci_high, range_low, range_high))
+    stats_rows, low_rows, high_rows, range_low_rows, range_high_rows = (
+        _json_rows(a) for a in (stats, ci_low, ci_high, range_low, range_high))
     rate_index = {k: STATISTICS.index(k) for k in ("keep", "invert", "discard", "add", "kept_or_inverted")}
     after_index, added_index = STATISTICS.index("accuracy_after"), STATISTICS.index("accuracy_added")
-    out = []
+    out: list[dict[str, Any]] = []
     for g, (keep, invert, add, discard, _, _) in enumerate(pooled.tolist()):
         out.append({
             "labels": int(counts.labels[g]),
             "instances": keep + invert + add + discard,
             "counts": {"keep": keep, "invert": invert, "discard": discard, "add": add},
-            "rates": {k: stats[g][i] for k, i in rate_index.items()},
+            "rates": {k: stats_rows[g][i] for k, i in rate_index.items()},
             "accuracy_before": before[g][0],
-            "accuracy_after": stats[g][after_index],
-            "accuracy_added": stats[g][added_index],
-            "ci95": {name: [ci_low[g][i], ci_high[g][i]] for i, name in enumerate(STATISTICS)},
-            "classifier_range95": {name: [range_low[g][i], range_high[g][i]] for i, name in enumerate(STATISTICS)},
+            "accuracy_after": stats_rows[g][after_index],
+            "accuracy_added": stats_rows[g][added_index],
+            "ci95": {name: [low_rows[g][i], high_rows[g][i]] for i, name in enumerate(STATISTICS)},
+            "classifier_range95": {name: [range_low_rows[g][i], range_high_rows[g][i]] for i, name in enumerate(STATISTICS)},
         })  # fmt: skip
     return out
 

@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pipeline.study import StudyDefinition
+from pipeline.study import StudyDefinition, StudyObject
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
 
 
 def percent(value: float | None, digits: int = 1) -> str:
@@ -14,13 +20,13 @@ def percent(value: float | None, digits: int = 1) -> str:
     return "n/a" if value is None else f"{100 * value:.{digits}f}%"
 
 
-def percent_ci(pair) -> str:
+def percent_ci(pair: Sequence[float | None]) -> str:
     """A (low, high) pair of shares as "[57.5, 65.0]" (percent), ``"n/a"`` if either is None."""
     low, high = pair
     return "n/a" if low is None or high is None else f"[{100 * low:.1f}, {100 * high:.1f}]"
 
 
-def _cell_values(report: dict, grid: int, key: str) -> np.ndarray:
+def _cell_values(report: dict[str, Any], grid: int, key: str) -> np.ndarray:
     """``(grid, grid)`` array indexed ``[y, x]`` of a per-cell statistic, NaN where no label starts."""
     values = np.full((grid, grid), np.nan)
     for c in report["per_cell"]:
@@ -37,7 +43,7 @@ def _accuracy_colour(value: float) -> str:
     return f"#{red:02x}{green:02x}50"
 
 
-def grid_svg(report: dict, study: StudyDefinition, cell_px: int = 64) -> str:
+def grid_svg(report: dict[str, Any], study: StudyDefinition, cell_px: int = 64) -> str:
     """An inline SVG of the study grid: per cell, accuracy before → after, coloured by after.
 
     y grows upward (N = +y) as in the study definition. The true goal is outlined in
@@ -49,7 +55,7 @@ def grid_svg(report: dict, study: StudyDefinition, cell_px: int = 64) -> str:
     size = n * cell_px
     by_cell = {tuple(c["cell"]): c for c in report["per_cell"]}
 
-    def rgb(obj) -> str:
+    def rgb(obj: StudyObject) -> str:
         r, g, b, _ = obj.rgba
         return f"#{int(r * 255):02x}{int(g * 255):02x}{int(b * 255):02x}"
 
@@ -100,7 +106,7 @@ def grid_svg(report: dict, study: StudyDefinition, cell_px: int = 64) -> str:
     return "".join(parts)
 
 
-def _figure():
+def _figure() -> type[Figure]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -109,13 +115,13 @@ def _figure():
     return Figure
 
 
-def _png(fig) -> bytes:
+def _png(fig: Figure) -> bytes:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", metadata={"Software": None})
     return buffer.getvalue()
 
 
-def grid_png(report: dict, study: StudyDefinition) -> bytes:
+def grid_png(report: dict[str, Any], study: StudyDefinition) -> bytes:
     """Two 6×6 heat maps: accuracy before and after filtering per cell (the state an action starts from)."""
     Figure = _figure()
     n = study.grid_size
@@ -140,13 +146,13 @@ def grid_png(report: dict, study: StudyDefinition) -> bytes:
     return _png(fig)
 
 
-def _square(x: int, y: int, colour: str):
+def _square(x: int, y: int, colour: str) -> Rectangle:
     from matplotlib.patches import Rectangle
 
     return Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor=colour, linewidth=2)
 
 
-def actions_png(report: dict) -> bytes:
+def actions_png(report: dict[str, Any]) -> bytes:
     """Bars per labelled action: accuracy before and after filtering (95% CI over classifiers), discard rate."""
     Figure = _figure()
     actions = report["per_action"]

@@ -9,6 +9,7 @@ import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -42,11 +43,11 @@ class LabelSet:
     """index into ``study.labelled_actions()`` of each label"""
     delta: np.ndarray
     """+1 good, -1 bad, 0 not sure"""
-    exclusions: dict
+    exclusions: dict[str, Any]
     """the rules applied and how many participants each removed"""
 
 
-def _as_bool(value, column: str, where: str) -> bool:
+def _as_bool(value: Any, column: str, where: str) -> bool:  # a CSV or JSONL cell: any JSON value
     if isinstance(value, bool):
         return value
     text = str(value).strip().lower()
@@ -57,7 +58,7 @@ def _as_bool(value, column: str, where: str) -> bool:
     raise ValueError(f"{where}: column {column!r} must be true or false, got {value!r}")
 
 
-def _as_int(value, column: str, where: str) -> int:
+def _as_int(value: Any, column: str, where: str) -> int:  # a CSV or JSONL cell: any JSON value
     if isinstance(value, bool):
         raise ValueError(f"{where}: column {column!r} must be an integer, got {value!r}")
     try:
@@ -95,7 +96,7 @@ def exclusion_rules(include_debug: bool, include_incomplete: bool, exclude_synth
 
 
 def select_labels(
-    rows: Iterable[Mapping],
+    rows: Iterable[Mapping[str, Any]],
     study: StudyDefinition,
     *,
     include_debug: bool = False,
@@ -116,7 +117,7 @@ def select_labels(
     actions = study.labelled_actions()
     by_clip_step = {(la.clip, la.step): i for i, la in enumerate(actions)}
     shown = {(la.clip, la.step): la for la in study.shown_actions()}
-    per_participant: dict[str, dict] = {}
+    per_participant: dict[str, dict[str, Any]] = {}
     has_checks = False
     for number, row in enumerate(rows, start=1):
         where = f"{source} row {number}"
@@ -168,15 +169,16 @@ def select_labels(
     # same crowd and the same function as the server's dashboard and export.
     crowd = [name for name, p in per_participant.items() if has_checks and (include_debug or not p["debug"])]
     table = build_table(study, [per_participant[name]["checks"] for name in crowd],
-                        [(i, *answer) for i, name in enumerate(crowd) for answer in per_participant[name]["answers"]])
+                        [(i, clip, step, label, ms) for i, name in enumerate(crowd)
+                         for clip, step, label, ms in per_participant[name]["answers"]])
     report = quality_flags(table, study.checks.quality)
     quality_excluded = {name: report.reasons[i] for i, name in enumerate(crowd)
                         if report.excluded[i] and not include_flagged}
 
     excluded = {"debug": 0, "incomplete": 0, "synthetic": 0}
     excluded_for_quality = 0
-    excluded_by_flag = dict.fromkeys(study.checks.quality.exclude, 0)
-    kept: list[tuple[str, dict]] = []
+    excluded_by_flag: dict[str, int] = dict.fromkeys(study.checks.quality.exclude, 0)
+    kept: list[tuple[str, dict[str, Any]]] = []
     for name, p in per_participant.items():
         if p["debug"] and not include_debug:
             excluded["debug"] += 1
@@ -224,7 +226,7 @@ def select_labels(
     )
 
 
-def _row_checks(row: Mapping, where: str) -> ParticipantChecks:
+def _row_checks(row: Mapping[str, Any], where: str) -> ParticipantChecks:
     """The check columns of an export row (comprehension attempts and pass, time on task)."""
     seconds = row.get("time_on_task_s")
     return ParticipantChecks(_as_int(row["comprehension_attempts"], "comprehension_attempts", where),
@@ -232,12 +234,12 @@ def _row_checks(row: Mapping, where: str) -> ParticipantChecks:
                              float("nan") if seconds in (None, "") else float(seconds))
 
 
-def _response_ms(row: Mapping, where: str) -> float:
+def _response_ms(row: Mapping[str, Any], where: str) -> float:
     """The row's response time; NaN without the column (speeding is then not raised)."""
     return float("nan") if row.get("response_ms") in (None, "") else _as_int(row["response_ms"], "response_ms", where)
 
 
-def read_label_file(path: str | Path) -> tuple[list[dict], str]:
+def read_label_file(path: str | Path) -> tuple[list[dict[str, Any]], str]:
     """Rows of a label export file (CSV or JSON Lines) and the file's SHA-256.
 
     The format is chosen by extension (``.csv``, ``.jsonl``/``.ndjson``/``.json``),
@@ -258,7 +260,7 @@ def read_label_file(path: str | Path) -> tuple[list[dict], str]:
         raise ValueError(f"labels file {path} is not UTF-8 text") from None
     suffix = path.suffix.lower()
     is_jsonl = suffix in (".jsonl", ".ndjson", ".json") or (suffix != ".csv" and text.lstrip().startswith("{"))
-    rows: list[dict] = []
+    rows: list[dict[str, Any]] = []
     if is_jsonl:
         for number, line in enumerate(text.splitlines(), start=1):
             if not line.strip():
@@ -280,7 +282,7 @@ def read_label_file(path: str | Path) -> tuple[list[dict], str]:
     return rows, digest
 
 
-def rows_digest(rows: Sequence[Mapping]) -> str:
+def rows_digest(rows: Sequence[Mapping[str, Any]]) -> str:
     """SHA-256 of the rows' canonical JSON (keys sorted, values as text), independent of row order."""
     canonical = sorted(json.dumps({k: str(v) for k, v in r.items()}, sort_keys=True) for r in rows)
     return hashlib.sha256("\n".join(canonical).encode()).hexdigest()

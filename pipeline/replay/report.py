@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,6 +23,9 @@ from pipeline.replay.figures import actions_png, grid_png, grid_svg, percent, pe
 from pipeline.replay.inputs import LabelSet
 from pipeline.study import GROUND_TRUTH_TEXT, GROUND_TRUTHS, LabelledAction, StudyDefinition
 
+if TYPE_CHECKING:
+    from pipeline.nb import BatchedMultinomialNB
+
 #: The paper's figures for its 10 MTurk participants (Section V-B).
 PAPER_FIGURES: dict[str, float | int] = {
     "participants": 10,
@@ -36,7 +40,7 @@ PAPER_FIGURES: dict[str, float | int] = {
 
 
 def replay_report(
-    classifiers,
+    classifiers: BatchedMultinomialNB,
     labels: LabelSet,
     study: StudyDefinition,
     grid: int,
@@ -47,7 +51,7 @@ def replay_report(
     crowd_resamples: int = CROWD_RESAMPLES,
     prediction: str = "argmax",
     jobs: int = 1,
-) -> dict:
+) -> dict[str, Any]:
     """The content of replay.json without inputs/config/versions (added by the writer).
 
     Overall, per participant, per labelled action (clip × step; the paper's 12)
@@ -93,7 +97,8 @@ def replay_report(
     )
     by_kind = counts["participant_kind"].after.reshape(len(labels.participants), len(LABEL_KINDS), -1, len(COUNT_FIELDS))
     kinds = np.bincount(label_kind(labels.delta, oracle), minlength=len(LABEL_KINDS))
-    corrected = corrections(*(by_kind[..., field[f]] for f in ("keep", "invert", "discard", "add")), kinds, seed, n_resamples)
+    keep, invert, discard, add = (by_kind[..., field[f]] for f in ("keep", "invert", "discard", "add"))
+    corrected = corrections(keep, invert, discard, add, kinds, seed, n_resamples)
     overall = group_summaries(counts["overall"], seed, n_resamples)[0]
     per_participant = []
     for name, platform, synthetic, summary in zip(
@@ -123,7 +128,7 @@ def replay_report(
     }
 
 
-def _action_fields(la: LabelledAction) -> dict:
+def _action_fields(la: LabelledAction) -> dict[str, Any]:
     return {
         "clip": la.clip,
         "path": la.path,
@@ -162,7 +167,7 @@ def definitions(ground_truth: str) -> dict[str, str]:
     }
 
 
-def label_independence(labels: LabelSet, n_actions: int) -> dict:
+def label_independence(labels: LabelSet, n_actions: int) -> dict[str, Any]:
     """Whether this label set's discard rate and accuracy after filtering are fixed by the classifiers alone.
 
     Under Section III's rule a label's decision depends on (state, action, sign of Δ)
@@ -181,12 +186,12 @@ def label_independence(labels: LabelSet, n_actions: int) -> dict:
     }
 
 
-def full_report(report: dict, inputs: dict, config: dict, versions: dict) -> dict:
+def full_report(report: dict[str, Any], inputs: dict[str, Any], config: dict[str, Any], versions: dict[str, str]) -> dict[str, Any]:
     """replay.json: the headline figures first, then groups, then inputs, config and versions."""
     head = ("counts", "rates", "accuracy_before", "accuracy_after", "accuracy_added", "ci95", "classifier_range95",
             "instances", "participants", "labels", "classifiers", "exclusions", "paper", "ground_truth",
             "baselines", "corrections", "label_independent")  # fmt: skip
-    out = {"format": REPLAY_FORMAT}
+    out: dict[str, Any] = {"format": REPLAY_FORMAT}
     out.update({k: report[k] for k in head})
     out["definitions"] = definitions(report["ground_truth"])
     out.update({k: report[k] for k in ("per_participant", "per_action", "per_cell")})
@@ -209,7 +214,7 @@ def ground_truth_markdown(study: StudyDefinition, ground_truth: str = "manhattan
     }).removesuffix("\n")
 
 
-def replay_markdown(report: dict, study: StudyDefinition | None = None) -> str:
+def replay_markdown(report: dict[str, Any], study: StudyDefinition | None = None) -> str:
     """replay.md: a readable report with the paper's figures beside ours (templates/replay.md.j2 fed ``report``;
     with ``study``, the ground truth of its labelled actions at the end)."""
     return render_markdown("replay.md.j2", {
@@ -219,7 +224,7 @@ def replay_markdown(report: dict, study: StudyDefinition | None = None) -> str:
     })
 
 
-def write_replay(report: dict, study: StudyDefinition, out: str | Path) -> dict:
+def write_replay(report: dict[str, Any], study: StudyDefinition, out: str | Path) -> dict[str, Any]:
     """Write :data:`REPLAY_FILES` into ``out`` (replay.json last); ``report`` is :func:`full_report`'s."""
     from pipeline.outputs import check_writable, json_bytes, write_atomic
 
