@@ -514,7 +514,7 @@ class TeachWrite:
 
 
 class SQLiteTeachWriter(GroupCommitWriter[TeachWrite]):
-    """The label writer's group commit, saving teach answers: one answer = the participant lookup,
+    """The same group commit as the labels', saving teach answers: one answer = the participant lookup,
     the learner's step and its rows, in the group's ``BEGIN IMMEDIATE`` ... ``COMMIT``.
 
     Every learner change of an answer on this file happens under the process's writer lock
