@@ -90,8 +90,10 @@ class SQLiteSessionStore:
         self._conn = open_sqlite_connection(engine, busy_timeout_ms=0)
         self._conn.execute("PRAGMA wal_autocheckpoint=0")
         self._commit_ok = self._conn.execute("PRAGMA synchronous").fetchone()[0] <= 1
-        #: the worker threads' connection: waits for other processes like the pool's connections
+        #: the worker threads' connection: waits for other processes like the pool's connections, and
+        #: like the loop's leaves checkpoints to WalCheckpointer (one in a COMMIT would hold the writer lock)
         self._waiting = open_sqlite_connection(engine)
+        self._waiting.execute("PRAGMA wal_autocheckpoint=0")
         self._write_lock = write_lock(engine) or threading.Lock()
         #: each connection is used by one thread at a time (tests run several event loops)
         self._conn_lock = threading.Lock()
