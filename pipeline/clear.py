@@ -178,23 +178,36 @@ def filtered_feedback(delta: np.ndarray, pred: np.ndarray, confidence: np.ndarra
     return value
 
 
-def clear_filter(delta: np.ndarray, probs: np.ndarray,
-                 add_scale=0.5, pred: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Filter feedback sums Δ by the classifier's prediction (Section III-A), elementwise.
+def clear_decision(delta, pred, confidence, add_scale=0.5) -> tuple[np.ndarray, np.ndarray]:
+    """CLEAR's filter (Section III-A), elementwise: the decision and the Δ passed to Policy Shaping.
 
-    ``delta``: ``(...,)`` Δ_{s,a}; ``probs``: ``(..., 3)`` predict_proba for the same pairs;
-    ``pred``: pred_s when it was drawn (``prediction="sample"``), else None for the argmax.
-    Returns ``(decision, value)``: decision codes (:data:`DECISIONS`) and the Δ passed to
-    Policy Shaping (:func:`filtered_feedback`).
+    ``delta``: ``(...,)`` Δ_{s,a} (a sum of signals, or one signal f); ``pred``: pred_s, the
+    class index (argmax or drawn); ``confidence``: its probability probs[pred_s]. Returns
+    ``(decision, value)``: the codes of :data:`DECISIONS` (KEEP where the signs agree,
+    INVERT where they differ, ADD where Δ = 0, DISCARD where pred_s is stagnate) and
+    :func:`filtered_feedback`'s value. Every path calls this or is tested against it: the
+    learner (:mod:`pipeline.learners.clear`) per request and per arriving signal, the
+    numpy step and the compiled kernel as its fast twins.
     """
     delta = np.asarray(delta, dtype=np.float64)
-    probs = np.asarray(probs, dtype=np.float64)
-    pred = np.argmax(probs, axis=-1) if pred is None else np.asarray(pred)
-    confidence = np.take_along_axis(probs, pred[..., None], axis=-1)[..., 0]
+    pred = np.asarray(pred)
     slope = SLOPE_SIGN[pred]
     decision = np.where(slope == 0, DISCARD,
                         np.where(delta == 0, ADD, np.where(np.sign(delta) == slope, KEEP, INVERT)))
     return decision, filtered_feedback(delta, pred, confidence, add_scale)
+
+
+def clear_filter(delta: np.ndarray, probs: np.ndarray,
+                 add_scale=0.5, pred: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`clear_decision` from the classifier's probabilities, elementwise.
+
+    ``delta``: ``(...,)`` Δ_{s,a}; ``probs``: ``(..., 3)`` predict_proba for the same pairs;
+    ``pred``: pred_s when it was drawn (``prediction="sample"``), else None for the argmax.
+    """
+    probs = np.asarray(probs, dtype=np.float64)
+    pred = np.argmax(probs, axis=-1) if pred is None else np.asarray(pred)
+    confidence = np.take_along_axis(probs, pred[..., None], axis=-1)[..., 0]
+    return clear_decision(delta, pred, confidence, add_scale)
 
 
 def log_likelihood_tables(model, grid: int, n_actions: int,

@@ -354,12 +354,17 @@ class StudyDefinition(_Frozen):
         """SHA-256 of the canonical JSON of this definition (keys sorted).
 
         A labelling study leaves out ``mode`` and ``teach``, so its digest (and the media
-        cached under it) is what it was before the teach mode existed.
+        cached under it) is what it was before the teach mode existed; a teach study leaves
+        out ``teach.clear`` while it holds the defaults.
         """
         data = self.model_dump(mode="json")
         if self.mode == "label":
             data.pop("mode")
             data.pop("teach")
+        elif data["teach"]["clear"] == TeachSettings().clear.model_dump(mode="json"):
+            # likewise a teach study with CLEAR's default options keeps the digest it had
+            # before [teach.clear] existed (the options change no video)
+            data["teach"].pop("clear")
         blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()
 

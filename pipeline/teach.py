@@ -27,25 +27,29 @@ stored answers to a new learner with the same plan and seed rebuilds it exactly.
 
 from __future__ import annotations
 
-import functools
 import hashlib
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
-from scipy.special import logit
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
-from pipeline.clear import CLEARConfig, DECISIONS, clear_filter, encode_features, episode_label, filtered_feedback, \
-    prediction_from_jll
-from pipeline.engine import AgentSpec, agent_stream
-from pipeline.nb import STAGNATE, BatchedMultinomialNB
-from pipeline.policy import boltzmann_log_weights, policy_shaping_log_weights, sample_from_log_weights
+from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
+from pipeline.engine import AgentSpec
+from pipeline.learners import BatchedPairClassifier, make_learner
+from pipeline.nb import BatchedMultinomialNB
 from pipeline.task import ReachTask
 
 #: Answer text -> the feedback Δ it adds.
 DELTA_OF_ANSWER: dict[str, int] = {"good": 1, "bad": -1, "none": 0}
-LEARNERS = ("q", "ps", "clear")
+
+
+#: The ``[teach.clear]`` table: CLEAR's named options (:data:`pipeline.clear.CLEAR_OPTIONS`,
+#: each defaulting to its first value), the same ones ``simulate`` and ``pretrain`` take as flags.
+TeachCLEAROptions = create_model(
+    "TeachCLEAROptions", __config__=ConfigDict(frozen=True, extra="forbid"),
+    **{name: (Literal[values], Field(default=values[0], description=f"pipeline.clear.CLEARConfig.{name}"))
+       for name, values in CLEAR_OPTIONS.items()})  # type: ignore[call-overload]
 
 
 class TeachSettings(BaseModel):
@@ -71,6 +75,9 @@ class TeachSettings(BaseModel):
         default=None, description="a `clear-study pretrain` output directory; each session starts from one of them")
     seed: int = Field(default=0, ge=0, description="root seed; each session's seed derives from it")
     allow_no_answer: bool = Field(default=True, description="offer 'No answer' (no feedback on this move)")
+    clear: TeachCLEAROptions = Field(  # type: ignore[valid-type]
+        default_factory=TeachCLEAROptions, description="CLEAR's named options (learner clear); a pretrained "
+        "classifier must have been trained with the same ones")
 
 
 @dataclass(frozen=True)
@@ -109,7 +116,7 @@ class TeachPlan:
             "task": {"grid": t.grid, "start": list(t.start) if t.start else None, "goal": list(t.goal_cell),
                      "distractor": list(t.distractor), "steps": t.n_steps, "goal_reward": t.goal_reward,
                      "distractor_reward": t.distractor_reward, "step_reward": t.step_reward,
-                     "end_at_goal": t.end_at_goal, "actions": list(t.actions)},
+                     "end_at_goal": t.end_at_goal, "actions": list(t.actions), "off_grid": t.off_grid},
             "agent": {"kind": self.agent.kind, "C": self.agent.C, "alpha": self.agent.alpha,
                       "gamma": self.agent.gamma, "tau": self.agent.tau, "tau_decay": self.agent.tau_decay,
                       "clear": self.agent.clear.to_dict()},
@@ -125,7 +132,8 @@ def plan_from_dict(data: dict) -> TeachPlan:
         task = ReachTask(grid=int(t["grid"]), start=tuple(t["start"]) if t["start"] else None, goal=tuple(t["goal"]),
                          distractor=tuple(t["distractor"]), steps=int(t["steps"]), goal_reward=float(t["goal_reward"]),
                          distractor_reward=float(t["distractor_reward"]), step_reward=float(t["step_reward"]),
-                         end_at_goal=bool(t["end_at_goal"]), actions=tuple(t["actions"]))
+                         end_at_goal=bool(t["end_at_goal"]), actions=tuple(t["actions"]),
+                         off_grid=str(t.get("off_grid", "stay")))  # plans stored before off_grid was kept: "stay"
         agent = AgentSpec(kind=a["kind"], C=float(a["C"]), alpha=float(a["alpha"]), gamma=float(a["gamma"]),
                           tau=float(a["tau"]), tau_decay=float(a["tau_decay"]), clear=CLEARConfig(**a["clear"]))
         return TeachPlan(task, agent, int(data["taught"]), int(data["unsupervised_between"]))
@@ -138,7 +146,7 @@ def plan_for(settings: TeachSettings, grid: int, start, goal, distractor, steps:
     task = ReachTask(grid=grid, start=tuple(start), goal=tuple(goal), distractor=tuple(distractor),
                      steps=settings.steps_per_episode or steps)
     if settings.learner == "clear":
-        agent = AgentSpec(kind="clear", clear=CLEARConfig(C=settings.C))
+        agent = AgentSpec(kind="clear", clear=CLEARConfig(C=settings.C, **settings.clear.model_dump()))
     else:
         agent = AgentSpec(kind=settings.learner, C=settings.C if settings.learner == "ps" else 0.5)
     return TeachPlan(task, agent, settings.taught_episodes, settings.unsupervised_between)
@@ -185,42 +193,52 @@ class AnswerOutcome:
 
 
 class TeachLearner:
-    """One participant's learner; see the module docstring.
+    """One participant's learner: the stepper of :mod:`pipeline.learners` driven one answer at a time.
 
     ``initial_counts``: optional ``(class_count (3,), feature_count (3, F))`` of a pretrained
-    CLEAR classifier to start from. State lives in arrays of fixed size (O(S·A)) plus the
-    returns (O(E)); nothing grows with the number of answers.
+    CLEAR classifier to start from (its prior is the plan's ``clear.prior``). State lives in
+    arrays of fixed size (O(S·A)) plus the returns (O(E)); nothing grows with the number of
+    answers.
     """
 
     def __init__(self, plan: TeachPlan, seed: int, initial_counts: tuple[np.ndarray, np.ndarray] | None = None):
         self.plan, self.seed = plan, int(seed)
         task, agent = plan.task, plan.agent
-        self._rng = agent_stream(self.seed, 0, agent)
-        S, A = task.n_states, task.n_actions
+        classifier = None
+        if agent.kind == "clear":
+            classifier = BatchedPairClassifier(task, agent.clear, initial_counts)
+        self.learner = make_learner(task, agent, plan.episodes, self.seed, 0, classifier)
         self._goal = task.state_index(task.goal_cell)
-        self.Q_ = np.zeros((S, A))
-        self.delta_ = np.zeros((S, A))  # Δ_{s,a} = #good - #bad
-        self.tau_ = agent.tau
-        self._logit_c = logit(agent.trust)
-        self.returns_: list[float] = []
-        config = agent.clear
-        self._features = config.features
-        self._pair_features = _pair_features(task.grid, A, config.features)
-        n_feat = self._pair_features.shape[1]
-        if initial_counts is not None:
-            class_count, feature_count = (np.asarray(c, dtype=np.float64) for c in initial_counts)
-            if class_count.shape != (3,) or feature_count.shape != (3, n_feat):
-                raise ValueError(f"pretrained classifier has shapes {class_count.shape}, {feature_count.shape}; "
-                                 f"this task needs (3,), (3, {n_feat}) ({config.features} features)")
-            self.model_ = BatchedMultinomialNB.from_counts(class_count[None], feature_count[None], config.alpha)
-        else:
-            self.model_ = BatchedMultinomialNB(1, n_feat, config.alpha)
-        self.r_max_, self.r_min_ = (-np.inf, np.inf) if config.initial_r == "observed" else (0.0, 0.0)
-        self._best: set[tuple[int, int]] = set()  # traj_m
-        self._predict()
-        self.episode_ = 0
         self.done_ = False
         self._begin_episode()  # episode 1 is always a taught one
+
+    # -- what the learner holds ----------------------------------------------------------
+    @property
+    def episode_(self) -> int:
+        return self.learner.episode_
+
+    @property
+    def returns_(self) -> list[float]:
+        return self.learner.returns_
+
+    @property
+    def Q_(self) -> np.ndarray:
+        return self.learner.Q_  # type: ignore[attr-defined]
+
+    @property
+    def delta_(self) -> np.ndarray | None:
+        """``(S, A)`` the answers' Δ (None for Q-learning, which keeps none)."""
+        return getattr(self.learner, "delta_", None)
+
+    @property
+    def tau_(self) -> float:
+        return self.learner.tau_  # type: ignore[attr-defined]
+
+    @property
+    def model_(self) -> BatchedMultinomialNB | None:
+        """CLEAR's classifier (None for the other learners)."""
+        classifier = getattr(self.learner, "classifier_", None)
+        return classifier.model if classifier is not None else None
 
     # -- the step the participant sees ---------------------------------------------------
     @property
@@ -239,7 +257,7 @@ class TeachLearner:
     @property
     def feedback_uniform_(self) -> float:
         """This step's feedback uniform of the engine's stream (the simulated teacher's coin)."""
-        return float(self._u[2 + 2 * self._t])
+        return self.learner.feedback_uniform(self._t)
 
     def answer(self, delta: int) -> AnswerOutcome:
         """The participant's answer (+1, -1, 0) on the current step; advances to the next taught step."""
@@ -248,91 +266,43 @@ class TeachLearner:
         if delta not in (-1, 0, 1):
             raise ValueError(f"an answer is +1, -1 or 0, got {delta!r}")
         record, ended = self._step(delta)
+        assert record is not None
         outcome = AnswerOutcome(record)
         if ended:
             outcome.episodes.append(self._end_episode())
             outcome.episodes.extend(self._run_unsupervised())
         return outcome
 
-    # -- Section II-III, one step at a time ------------------------------------------------
+    # -- the loop of pipeline.reference, cut at the answer ----------------------------------
     def _begin_episode(self) -> None:
-        self.episode_ += 1
-        task = self.plan.task
-        self._u = self._rng.random(1 + 2 * task.n_steps)
-        self._s = task.start_from_uniform(self._u[0])
+        self._s = self.learner.begin_episode()
         self._t = 0
-        self._traj: list[tuple[int, int]] = []
-        self._return = 0.0
-        self._choose()
-
-    def _filtered(self, s: int) -> np.ndarray:
-        """``(A,)`` the Δ Policy Shaping uses in state s: raw for "ps", CLEAR's filter for "clear"."""
-        if self.plan.agent.kind == "ps":
-            return self.delta_[s]
-        if not self._trained:
-            return self.delta_[s].copy() if self.plan.agent.clear.before_training == "keep" else np.zeros_like(self.delta_[s])
-        return filtered_feedback(self.delta_[s], self._pred[s], self._confidence[s], self.plan.agent.clear.add_scale)
-
-    def _choose(self) -> None:
-        s, agent = self._s, self.plan.agent
-        if agent.kind == "q":
-            log_w = boltzmann_log_weights(self.Q_[s], self.tau_)
-        else:
-            log_w = policy_shaping_log_weights(self.Q_[s], self.tau_, self._filtered(s), self._logit_c)
-        self._a = int(sample_from_log_weights(log_w, self._u[1 + 2 * self._t]))
+        self._a = self.learner.choose(self._s, self._t)
 
     def _step(self, delta: int, record: bool = True) -> tuple[FeedbackRecord | None, bool]:
         """One step with the answer ``delta``; ``record=False`` (an unsupervised step, whose record
         nobody keeps) skips CLEAR's decision and value, which change nothing the learner holds."""
-        task, agent = self.plan.task, self.plan.agent
+        task, learner = self.plan.task, self.learner
         s, a, t = self._s, self._a, self._t
         s_next = int(task.next_state[s, a])
         r = float(task.reward[s_next])
-        self.delta_[s, a] += delta
-        decision, value = None, None
-        if not record:
-            pass
-        elif agent.kind == "ps":
-            value = float(self.delta_[s, a])
-        elif agent.kind == "clear":
-            value = float(self._filtered(s)[a])
-            if self._trained:
-                decision = DECISIONS[int(clear_filter(float(delta), self._probs[s, a])[0])].lower()
-            else:
-                decision = "keep" if agent.clear.before_training == "keep" and delta else "discard"
         terminal = task.end_at_goal and s_next == self._goal
-        target = r if terminal else r + agent.gamma * self.Q_[s_next].max()
-        self.Q_[s, a] = self.Q_[s, a] + agent.alpha * (target - self.Q_[s, a])
-        self._return += r
-        self._traj.append((s, a))
-        out = FeedbackRecord(self.episode_, t, s, a, int(delta), decision, value, r, s_next) if record else None
+        learner.step(s, a, t, r, s_next, terminal, delta)
+        out = None
+        if record:
+            decision, value = learner.record(s, a, t, delta)
+            out = FeedbackRecord(learner.episode_, t, s, a, int(delta), decision, value, r, s_next)
         self._s = s_next
         self._t += 1
         ended = terminal or self._t == task.n_steps
         if not ended:
-            self._choose()
+            self._a = learner.choose(self._s, self._t)
         return out, ended
 
     def _end_episode(self) -> EpisodeRecord:
-        agent, e, E = self.plan.agent, self.episode_, self.plan.episodes
-        R_e = self._return
-        self.returns_.append(R_e)
-        self.tau_ *= agent.tau_decay
-        if agent.kind == "clear":
-            label = int(episode_label(R_e, self.r_max_, self.r_min_, e, E))
-            samples = self._traj if label != STAGNATE else [p for p in self._traj if p not in self._best]
-            if e == 1 and agent.clear.first_episode_label == "skip":
-                samples = []
-            if samples:
-                pairs = np.array([s * self.plan.task.n_actions + a for s, a in samples])
-                self.model_.partial_fit(self._pair_features[pairs], np.full(len(samples), label),
-                                        np.full(len(samples), float(e * e)))
-                self._predict()
-            if R_e > self.r_max_:
-                self.r_max_, self._best = R_e, set(self._traj)
-            self.r_min_ = min(self.r_min_, R_e)
-        record = EpisodeRecord(e, self.plan.is_taught(e), R_e)
-        if e == E:
+        e = self.learner.episode_
+        record = EpisodeRecord(e, self.plan.is_taught(e), self.learner.end_episode())
+        if e == self.plan.episodes:
             self.done_ = True
         else:
             self._begin_episode()
@@ -347,28 +317,6 @@ class TeachLearner:
                 _, ended = self._step(0, record=False)
             finished.append(self._end_episode())
         return finished
-
-    def _predict(self) -> None:
-        """CLEAR's prediction and its probability for every (state, action), from the current model."""
-        model = self.model_
-        self._trained = bool(model.trained_[0])
-        if not self._trained:
-            return
-        jll = model.joint_log_likelihood(self._pair_features)[0]  # (S·A, K)
-        pred, confidence = prediction_from_jll(jll)
-        shape = self.delta_.shape
-        self._pred, self._confidence = pred.reshape(shape), confidence.reshape(shape)
-        self._probs = np.exp(model.log_proba_from_jll(jll)).reshape(shape + (jll.shape[-1],))
-
-
-@functools.lru_cache(maxsize=8)
-def _pair_features(grid: int, n_actions: int, features: str) -> np.ndarray:
-    """``(S·A, F)`` CLEAR's features of every (state, action) pair, row s·A + a; shared, read-only."""
-    cells = np.stack(np.divmod(np.arange(grid * grid), grid), axis=1)
-    out = encode_features(np.repeat(cells, n_actions, axis=0), np.tile(np.arange(n_actions), grid * grid),
-                          grid, features, n_actions)
-    out.setflags(write=False)
-    return out
 
 
 def replay_answers(plan: TeachPlan, seed: int, deltas, initial_counts=None) -> tuple[TeachLearner, list[AnswerOutcome]]:
