@@ -232,6 +232,27 @@ class LoadedClassifiers:
     features: str
     sha256: str
     """SHA-256 of classifiers.npz (verified against the manifest)"""
+    clear: CLEARConfig = field(default_factory=CLEARConfig)
+    """CLEAR's options the classifiers were trained with (manifest ``config.clear``; options a
+    manifest predates take their defaults, which every run then had)"""
+    off_grid: str = "stay"
+    """The task's ``off_grid`` they were trained on"""
+    end_at_goal: bool = False
+    """Whether an episode ended at the true goal in their training"""
+
+    def mismatch(self, clear: CLEARConfig, off_grid: str = "stay", end_at_goal: bool = False) -> str | None:
+        """Where these classifiers' training differs from a learner with ``clear`` on a task with
+        ``off_grid`` and ``end_at_goal``, in one phrase; None if it does not. Compared: CLEAR's
+        named options (:data:`pipeline.clear.CLEAR_OPTIONS`), its smoothing ``alpha`` and the task's."""
+        from pipeline.clear import CLEAR_OPTIONS
+
+        differ = [f"{name} {getattr(self.clear, name)!r} (here {getattr(clear, name)!r})"
+                  for name in (*CLEAR_OPTIONS, "alpha") if getattr(self.clear, name) != getattr(clear, name)]
+        if self.off_grid != off_grid:
+            differ.append(f"off_grid {self.off_grid!r} (here {off_grid!r})")
+        if self.end_at_goal != end_at_goal:
+            differ.append(f"end_at_goal {self.end_at_goal} (here {end_at_goal})")
+        return "pretrained with " + ", ".join(differ) if differ else None
 
 
 def load_classifiers(directory: str | Path) -> LoadedClassifiers:
@@ -259,6 +280,10 @@ def load_classifiers(directory: str | Path) -> LoadedClassifiers:
         encoding = manifest["classifiers"]["feature_encoding"]
         study = StudyDefinition.model_validate(manifest["study"]["definition"])
         grid, features = int(encoding["grid"]), str(encoding["features"])
+        config = manifest["config"]
+        known = {f.name for f in dataclasses.fields(CLEARConfig)}
+        clear = CLEARConfig(**{k: v for k, v in config.get("clear", {}).items() if k in known})
+        off_grid, end_at_goal = str(config.get("off_grid", "stay")), bool(config.get("end_at_goal", False))
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{manifest_path} is incomplete or invalid: {' '.join(str(e).split())}") from None
     npz_path = directory / "classifiers.npz"
@@ -286,4 +311,4 @@ def load_classifiers(directory: str | Path) -> LoadedClassifiers:
             f"feature_count {feature_count.shape}, alpha {arrays['alpha'].shape}"
         )
     classifiers = BatchedMultinomialNB.from_counts(class_count, feature_count, alpha=arrays["alpha"], fit_prior=fit_prior)
-    return LoadedClassifiers(classifiers, manifest, study, grid, features, actual)
+    return LoadedClassifiers(classifiers, manifest, study, grid, features, actual, clear, off_grid, end_at_goal)

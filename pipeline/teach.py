@@ -109,6 +109,17 @@ class TeachPlan:
         """1-based count of taught episodes up to and including ``episode``."""
         return (episode - 1) // (self.unsupervised_between + 1) + 1
 
+    def options(self) -> dict:
+        """The learner's options, for the outputs that ran it: its kind, its trust C, CLEAR's
+        named options (:data:`pipeline.clear.CLEAR_OPTIONS`, learner "clear" only) and the
+        task's ``off_grid``."""
+        agent = self.agent
+        out: dict = {"learner": agent.kind, "C": agent.trust}
+        if agent.kind == "clear":
+            out.update({name: getattr(agent.clear, name) for name in CLEAR_OPTIONS})
+        out["off_grid"] = self.task.off_grid
+        return out
+
     def to_dict(self) -> dict:
         """The plan as JSON-ready data (:func:`plan_from_dict` reads it back)."""
         t = self.task

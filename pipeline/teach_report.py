@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.clear import CLEARConfig
 from pipeline.engine import AgentSpec
 from pipeline.stats import auc, bootstrap_mean_ci, mean_curve_band
 from pipeline.teach import DELTA_OF_ANSWER, TeachLearner, TeachPlan, plan_from_dict, session_seed
@@ -108,13 +109,12 @@ def teacher_table(session: TaughtSession, plan: TeachPlan) -> np.ndarray:
     return np.sign(total)
 
 
-def counterfactual_learners(clear_c: float) -> dict[str, AgentSpec]:
-    """Name -> learner of the counterfactual: Q, PS at the paper's C values, PS with CLEAR."""
-    from pipeline.clear import CLEARConfig
-
+def counterfactual_learners(clear: CLEARConfig) -> dict[str, AgentSpec]:
+    """Name -> learner of the counterfactual: Q, PS at the paper's C values, PS with CLEAR under
+    ``clear`` (the sessions' own C and options)."""
     learners = {"q": AgentSpec("q")}
     learners.update({f"ps-{c:g}": AgentSpec("ps", C=c) for c in PAPER_PS_C})
-    learners["clear"] = AgentSpec("clear", clear=CLEARConfig(C=clear_c))
+    learners["clear"] = AgentSpec("clear", clear=clear)
     return learners
 
 
@@ -168,7 +168,8 @@ def teach_report(sessions: Sequence[TaughtSession], runs: int, seed: int) -> tup
     participants = []
     for s in sessions:
         participants.append({"participant": s.participant, "platform": s.platform, "status": s.status,
-                             "learner": s.plan["agent"]["kind"], "seed": s.seed,
+                             "learner": s.plan["agent"]["kind"], "options": plan_from_dict(s.plan).options(),
+                             "seed": s.seed,
                              "returns": [e["return"] for e in s.episodes],
                              "taught": [e["taught"] for e in s.episodes], **feedback_quality(s)})
     pooled_quality = {key: sum(p[key] for p in participants)
@@ -181,7 +182,8 @@ def teach_report(sessions: Sequence[TaughtSession], runs: int, seed: int) -> tup
 
     episodes = plan_from_dict(sessions[0].plan).episodes
     comparable = [s for s in sessions if plan_from_dict(s.plan).episodes == episodes]
-    learners = counterfactual_learners(float(sessions[0].plan["agent"]["clear"]["C"]))
+    first = plan_from_dict(sessions[0].plan)
+    learners = counterfactual_learners(first.agent.clear)
     curves, aucs = {}, {}
     for name, agent in learners.items():
         per = np.stack([counterfactual_returns(s, agent, runs, seed) for s in comparable])  # (P, runs, E)
@@ -195,6 +197,8 @@ def teach_report(sessions: Sequence[TaughtSession], runs: int, seed: int) -> tup
         "pooled": {"curve": pooled_curve(returns), "feedback": pooled_quality},
         "counterfactual": {"runs_per_participant": runs, "episodes": episodes, "feedback_rate": FEEDBACK_RATE,
                            "participants": [s.participant for s in comparable], "learners": aucs,
+                           "options": {name: TeachPlan(first.task, agent, episodes, 0).options()
+                                       for name, agent in learners.items()},
                            "assumptions": list(COUNTERFACTUAL_ASSUMPTIONS)},
         "ground_truth": "good iff the move's outcome is among the closest (Chebyshev) to the true goal of all "
                         "the actions' outcomes (the paper's simulated oracle aimed at the true goal)",

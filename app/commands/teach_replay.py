@@ -1,7 +1,8 @@
 """``clear-study teach-replay``: re-run every teach-mode session offline from its stored answers.
 
 Each session's learner is rebuilt from its stored plan, seed and pretrained classifier and fed
-the stored answers in order; every stored decision, value passed to the learner, reward and
+the stored answers in order (``--out`` records each session's learner options,
+:meth:`pipeline.teach.TeachPlan.options`); every stored decision, value passed to the learner, reward and
 episode return must come out exactly (bit for bit). One line per session on stdout; exit code 1
 if any session differs, 2 for bad input.
 """
@@ -25,12 +26,14 @@ def run(args: argparse.Namespace) -> int:
 
     from app.core.db import existing_database
     from app.services.teach import replay_session, stored_sessions
+    from pipeline.teach import plan_from_dict
 
     results = []
     with existing_database(args.db, "the teach sessions") as db:
         for participant, session, feedback, episodes in stored_sessions(db):
             differences = replay_session(session, feedback, episodes)
             results.append({"participant": participant.pseudonym, "platform": participant.platform,
+                            "options": plan_from_dict(session.plan).options(),
                             "answers": len(feedback), "episodes": len(episodes), "exact": not differences,
                             "differences": differences[:10]})
     for r in results:

@@ -2,7 +2,8 @@
 counterfactual of a teach-mode study's sessions, as JSON, Markdown and plots.
 
 Output directory (default DATA_DIR/teach-report/<UTC time>, the newest is on the admin
-dashboard): ``report.json`` (figures, config, inputs, package versions), ``report.md``,
+dashboard): ``report.json`` (figures, config, inputs, package versions; each participant's
+and each counterfactual learner's options), ``report.md``,
 ``learning_curves.png`` (per participant and pooled), ``counterfactual.png``.
 """
 

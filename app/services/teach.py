@@ -80,11 +80,16 @@ class TeachRuntime:
             from pipeline.pretrain import load_classifiers
 
             loaded = load_classifiers(self.settings.classifiers)
-            clear = self.plan.agent.clear
+            clear, task = self.plan.agent.clear, self.plan.task
             if loaded.grid != study.grid_size or loaded.features != clear.features:
                 raise ValueError(f"teach.classifiers {self.settings.classifiers}: pretrained on a {loaded.grid}x"
                                  f"{loaded.grid} grid with {loaded.features} features; this study needs "
                                  f"{study.grid_size}x{study.grid_size} with {clear.features}")
+            # a classifier trained under other options would run under this study's, silently
+            mismatch = loaded.mismatch(clear, task.off_grid, task.end_at_goal) if self.plan.agent.kind == "clear" else None
+            if mismatch is not None:
+                raise ValueError(f"teach.classifiers {self.settings.classifiers}: {mismatch}; set [teach.clear] "
+                                 "to the same options or pretrain again with them")
             self.classifiers = loaded
         self._live: OrderedDict[int, _Live] = OrderedDict()
         self._guard = threading.Lock()

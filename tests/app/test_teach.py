@@ -411,3 +411,47 @@ def test_no_answer_is_refused_where_the_study_does_not_offer_it(teach_client, db
     assert r.status_code == 422 and r.json()["detail"] == "this study does not offer 'none'"
     assert count(db, TeachFeedback) == 0
     assert answer(teach_client, session, state, "good")["answered"] == 1
+
+
+@pytest.fixture(scope="module")
+def uniform_classifiers(tmp_path_factory, teach_study):
+    from pipeline.clear import CLEARConfig
+    from pipeline.pretrain import PretrainConfig, pretrain, write_pretrained
+
+    out = tmp_path_factory.mktemp("uniform-classifiers")
+    write_pretrained(pretrain(teach_study, PretrainConfig(runs=2, episodes=10, seed=3, ps_C=(),
+                                                          clear=CLEARConfig(prior="uniform"))), teach_study, out)
+    return out
+
+
+def _with_teach(study, **changes):
+    return study.model_copy(update={"teach": study.teach.model_copy(update=changes)})
+
+
+def test_a_classifier_pretrained_under_other_options_is_refused_in_one_line(settings, teach_study, teach_media,
+                                                                            teach_atlas, uniform_classifiers):
+    # before: a `--clear-prior uniform` classifier ran with the fitted prior, silently
+    study = _with_teach(teach_study, classifiers=str(uniform_classifiers))
+    with pytest.raises(ValueError, match=r"pretrained with prior 'uniform' \(here 'fitted'\); set \[teach.clear\]") as e:
+        create_app(settings, study=study, media=teach_media, atlas=teach_atlas)
+    assert "\n" not in str(e.value)
+
+
+def test_a_classifier_pretrained_under_the_studys_options_starts_every_learner(settings, db, teach_study, teach_media,
+                                                                                teach_atlas, uniform_classifiers):
+    from pipeline.teach import TeachCLEAROptions
+
+    study = _with_teach(teach_study, classifiers=str(uniform_classifiers), clear=TeachCLEAROptions(prior="uniform"))
+    application = create_app(settings, study=study, media=teach_media, atlas=teach_atlas)
+    try:
+        with TestClient(application) as client:
+            session, state = begin(client)
+            answer(client, session, state, "good")
+        stored = db.execute(select(TeachSession)).scalar_one()
+        assert stored.classifier is not None and plan_from_dict(stored.plan).agent.clear.prior == "uniform"
+        learner = application.state.teach_runtime._slot(stored.participant_id).learner
+        np.testing.assert_array_equal(learner.model_.class_log_prior_, np.full((1, 3), -np.log(3)))
+        np.testing.assert_array_equal(learner.model_.class_count_[0] >= np.array(stored.classifier["class_count"]),
+                                      True)
+    finally:
+        application.state.engine.dispose()

@@ -1,5 +1,9 @@
-"""The batched engine, with either kernel, and the plain reference give the same learning curves
-from the same random numbers."""
+"""Every learner gives the same learning curves, from the same random numbers, on every path:
+the plain reference (the steppers of pipeline.learners in a loop), the batched engine with
+either kernel, and live teaching (the same steppers driven one answer at a time).
+
+The paths and the learners are parametrized from their registries, so a learner registered
+in pipeline.learners.LEARNERS without agents here, or without a twin on any path, fails."""
 
 import itertools
 
@@ -7,11 +11,16 @@ import numpy as np
 import pytest
 
 from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
-from pipeline.engine import KERNELS, AgentSpec, run_batch
+from pipeline.engine import AGENT_KINDS, KERNELS, AgentSpec, run_batch
+from pipeline.learners import LEARNERS
 from pipeline.reference import run_reference
 from pipeline.task import ReachTask
+from pipeline.teach import TeachLearner, TeachPlan
+from pipeline.teacher import FEEDBACK_RATE, teacher_feedback
 
 RUNS, EPISODES, SEED = 3, 30, 12
+#: The paths a learner runs on besides the reference: the engine's two kernels and live teaching.
+PATHS = KERNELS + ("teach",)
 
 #: The options of issue 10; the others are crossed in full.
 NEW_OPTIONS = ("prior", "prediction", "filter_at")
@@ -24,8 +33,13 @@ CLEAR_AGENTS = [AgentSpec("clear", clear=CLEARConfig(**dict(zip(CROSSED, values)
 CLEAR_AGENTS += [AgentSpec("clear", clear=CLEARConfig(**{name: CLEAR_OPTIONS[name][1]})) for name in NEW_OPTIONS]
 CLEAR_AGENTS += [AgentSpec("clear", clear=CLEARConfig(**{name: CLEAR_OPTIONS[name][1] for name in NEW_OPTIONS})),
                  AgentSpec("clear", clear=CLEARConfig(**{name: values[1] for name, values in CLEAR_OPTIONS.items()}))]
-AGENTS = [AgentSpec("q"), AgentSpec("ps", C=0.0), AgentSpec("ps", C=0.5), AgentSpec("ps", C=1.0),
-          AgentSpec("ps", C=0.25), AgentSpec("ps", C=0.9)] + CLEAR_AGENTS
+#: Per learner kind, every setting the equivalence test runs it with; one entry per registered learner.
+AGENTS_BY_KIND = {
+    "q": [AgentSpec("q")],
+    "ps": [AgentSpec("ps", C=c) for c in (0.0, 0.5, 1.0, 0.25, 0.9)],
+    "clear": CLEAR_AGENTS,
+}
+AGENTS = [agent for kind in ("q", "ps", "clear") for agent in AGENTS_BY_KIND[kind]]
 
 
 @pytest.fixture(params=KERNELS)
@@ -33,13 +47,48 @@ def kernel(request):
     return request.param
 
 
-def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8, *, kernel):
-    batch = run_batch(task, agents, runs, episodes, SEED, feedback_rate=feedback_rate, kernel=kernel)
+@pytest.fixture(params=PATHS)
+def path(request):
+    return request.param
+
+
+def teach_like_the_engine(plan: TeachPlan, seed: int, feedback_rate: float = FEEDBACK_RATE) -> TeachLearner:
+    """Answer every taught step as the engine's simulated teacher would: its verdict when the
+    step's feedback uniform is below the rate, no answer otherwise."""
+    teacher = teacher_feedback(plan.task)
+    learner = TeachLearner(plan, seed)
+    while not learner.done_:
+        speaks = learner.feedback_uniform_ < feedback_rate
+        learner.answer(int(teacher[learner.state_, learner.action_]) if speaks else 0)
+    return learner
+
+
+def assert_teach_same(task, agents, runs, episodes, feedback_rate):
+    """The teach path: a session's learner is run 0 of its seed, so the runs are seeds SEED, SEED + 1, ..."""
+    for agent in agents:
+        for run in range(runs):
+            reference = run_reference(task, agent, episodes, SEED + run, 0, feedback_rate=feedback_rate)
+            assert np.all(np.isfinite(reference.returns))
+            learner = teach_like_the_engine(TeachPlan(task, agent, episodes, 0), SEED + run, feedback_rate)
+            np.testing.assert_array_equal(learner.returns_, reference.returns, err_msg=f"{agent} run {run}")
+            if reference.classifier is not None:
+                np.testing.assert_array_equal(learner.model_.class_count_[0], reference.classifier.class_count_)
+                np.testing.assert_array_equal(learner.model_.feature_count_[0], reference.classifier.feature_count_)
+            elif agent.kind == "clear":
+                assert not learner.model_.trained_[0]
+
+
+def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8, *, kernel=None, path=None):
+    """Every agent on ``path`` (an engine kernel or "teach") equals the reference, bit for bit."""
+    path = path or kernel
+    if path == "teach":
+        return assert_teach_same(task, agents, runs, episodes, feedback_rate)
+    batch = run_batch(task, agents, runs, episodes, SEED, feedback_rate=feedback_rate, kernel=path)
     for i, agent in enumerate(agents):
         for run in range(runs):
             reference = run_reference(task, agent, episodes, SEED, run, feedback_rate=feedback_rate)
-            np.testing.assert_allclose(batch.returns[i, run], reference.returns, atol=1e-9, rtol=0,
-                                       err_msg=f"{agent} run {run}")
+            assert np.all(np.isfinite(reference.returns))
+            np.testing.assert_array_equal(batch.returns[i, run], reference.returns, err_msg=f"{agent} run {run}")
             assert batch.feedback_given[i, run] == reference.feedback_given
             assert batch.feedback_agreeing[i, run] == reference.feedback_agreeing
             assert batch.passed[i, run] == reference.passed, f"{agent} run {run}"
@@ -52,15 +101,20 @@ def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8, *
     return batch
 
 
+def test_every_registered_learner_has_its_settings_here():
+    # A new learner must bring its settings to this test, and a kind the engine accepts to AgentSpec.
+    assert list(AGENTS_BY_KIND) == list(LEARNERS) == list(AGENT_KINDS)
+
+
+@pytest.mark.parametrize("kind", list(LEARNERS))
+def test_every_learner_and_option_matches_the_reference_on_every_path(kind, path):
+    assert_same(ReachTask(grid=5, distractor=(0, 4)), AGENTS_BY_KIND[kind], runs=2, episodes=25, path=path)
+
+
 @pytest.mark.parametrize("distractor", [(0, 0), (4, 3), (4, 4)])
-def test_q_policy_shaping_and_clear_match_the_reference(distractor, kernel):
-    batch = assert_same(ReachTask(grid=5, distractor=distractor), AGENTS[:6] + [
-        CLEAR_AGENTS[0], AgentSpec("clear", clear=CLEARConfig(features="raw"))], kernel=kernel)
-    assert np.all(np.isfinite(batch.returns))
-
-
-def test_every_clear_option_matches_the_reference(kernel):
-    assert_same(ReachTask(grid=5, distractor=(0, 4)), CLEAR_AGENTS, runs=2, episodes=25, kernel=kernel)
+def test_q_policy_shaping_and_clear_match_the_reference(distractor, path):
+    assert_same(ReachTask(grid=5, distractor=distractor), AGENTS[:6] + [
+        CLEAR_AGENTS[0], AgentSpec("clear", clear=CLEARConfig(features="raw"))], path=path)
 
 
 @pytest.mark.parametrize("name", NEW_OPTIONS)
@@ -80,12 +134,13 @@ def test_sampled_predictions_are_seeded(kernel):
     assert not np.array_equal(first.returns, run_batch(task, [agent], 2, 30, SEED + 1, kernel=kernel).returns)
 
 
-def test_off_grid_slide_matches_the_reference(kernel):
+def test_off_grid_slide_matches_the_reference(path):
     agents = [AgentSpec("q"), AgentSpec("ps", C=0.9), CLEAR_AGENTS[0], CLEAR_AGENTS[-1]]
     slide = ReachTask(grid=5, distractor=(0, 4), off_grid="slide")
-    batch = assert_same(slide, agents, kernel=kernel)
-    assert not np.array_equal(batch.returns, run_batch(ReachTask(grid=5, distractor=(0, 4)), agents, RUNS, EPISODES,
-                                                       SEED, kernel=kernel).returns)
+    assert_same(slide, agents, path=path)
+    stay = ReachTask(grid=5, distractor=(0, 4))
+    assert not all(np.array_equal(run_reference(slide, agent, EPISODES, SEED).returns,
+                                  run_reference(stay, agent, EPISODES, SEED).returns) for agent in agents)
 
 
 def test_curves_differ_between_algorithms(kernel):
@@ -94,11 +149,11 @@ def test_curves_differ_between_algorithms(kernel):
     assert len({batch.returns[i].tobytes() for i in range(3)}) == 3
 
 
-def test_variants_match_the_reference(kernel):
+def test_variants_match_the_reference(path):
     agents = [AgentSpec("q"), AgentSpec("ps", C=0.75), CLEAR_AGENTS[0], CLEAR_AGENTS[-1]]
-    assert_same(ReachTask(grid=5, end_at_goal=True, distractor=(0, 4)), agents, kernel=kernel)
-    assert_same(ReachTask(grid=4, start=(0, 2), goal=(2, 1), distractor=(2, 3), steps=7), agents, kernel=kernel)
-    assert_same(ReachTask(grid=5, actions=(0, 1, 3, 5, 7)), agents, feedback_rate=0.3, kernel=kernel)
+    assert_same(ReachTask(grid=5, end_at_goal=True, distractor=(0, 4)), agents, path=path)
+    assert_same(ReachTask(grid=4, start=(0, 2), goal=(2, 1), distractor=(2, 3), steps=7), agents, path=path)
+    assert_same(ReachTask(grid=5, actions=(0, 1, 3, 5, 7)), agents, feedback_rate=0.3, path=path)
 
 
 def test_chunked_runs_equal_one_call(kernel):
@@ -119,19 +174,19 @@ def test_seed_determines_the_result(kernel):
     assert not np.array_equal(a.returns, run_batch(task, AGENTS[:3], 2, 10, 2, kernel=kernel).returns)
 
 
-def test_fallback_when_feedback_rules_out_every_action(kernel):
+def test_fallback_when_feedback_rules_out_every_action(path):
     # With only "stay" and "N", both are optimal in the top row (N bumps the edge), so
     # C = 0 gives Pr_c = 0 to both there and the policy falls back to Boltzmann.
     task = ReachTask(grid=4, actions=(0, 1), distractor=(0, 3))
-    batch = assert_same(task, [AgentSpec("ps", C=0.0), AgentSpec("ps", C=1.0)], runs=2, episodes=20, kernel=kernel)
-    assert np.all(np.isfinite(batch.returns))
+    assert_same(task, [AgentSpec("ps", C=0.0), AgentSpec("ps", C=1.0)], runs=2, episodes=20, path=path)
+    assert np.all(np.isfinite(run_reference(task, AgentSpec("ps", C=0.0), 20, SEED).returns))
 
 
-def test_extreme_trust_tiny_grids_and_constant_feedback(kernel):
+def test_extreme_trust_tiny_grids_and_constant_feedback(path):
     agents = [AgentSpec("ps", C=1.0), AgentSpec("clear", clear=CLEARConfig(C=1.0)),
               AgentSpec("clear", clear=CLEARConfig(C=0.0, before_training="keep"))]
     for task in (ReachTask(grid=2), ReachTask(grid=3, distractor=(2, 2)), ReachTask(grid=3, start=(2, 2))):
-        assert_same(task, agents, runs=2, episodes=15, feedback_rate=1.0, kernel=kernel)
+        assert_same(task, agents, runs=2, episodes=15, feedback_rate=1.0, path=path)
 
 
 def test_the_two_kernels_give_identical_results():

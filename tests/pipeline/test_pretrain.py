@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.clear import encode_features
+from pipeline.clear import CLEARConfig, encode_features
 from pipeline.pretrain import PretrainConfig, load_classifiers, pretrain, study_task, write_pretrained
 from pipeline.study import load_study
 
@@ -108,3 +108,27 @@ def test_the_new_options_from_the_command_line_reach_the_classifiers(tmp_path):
     np.testing.assert_array_equal(loaded.classifiers.class_log_prior_, np.full((3, 3), -np.log(3)))
     assert main(["pretrain", "--runs", "3", "--episodes", "10", "--out", str(tmp_path / "x"),
                  "--clear-prior", "flat"]) == 2
+    assert loaded.clear.prior == "uniform" and loaded.off_grid == "slide"
+    assert loaded.mismatch(loaded.clear, "slide") is None
+    assert loaded.mismatch(CLEARConfig(prediction="sample", filter_at="arrival"), "slide") == (
+        "pretrained with prior 'uniform' (here 'fitted')")
+    assert loaded.mismatch(loaded.clear, "stay") == "pretrained with off_grid 'slide' (here 'stay')"
+
+
+def test_the_classifiers_carry_the_options_they_were_trained_with(pretrained_dir, tmp_path):
+    loaded = load_classifiers(pretrained_dir)
+    assert (loaded.clear, loaded.off_grid, loaded.end_at_goal) == (TINY.clear, "stay", False)
+    assert loaded.mismatch(CLEARConfig()) is None
+    assert loaded.mismatch(CLEARConfig(), end_at_goal=True) == "pretrained with end_at_goal False (here True)"
+    # a manifest written before an option existed: the run had its default
+    old = tmp_path / "old"
+    old.mkdir()
+    for name in ("classifiers.npz", "curves.npz", "fig6.png"):
+        (old / name).write_bytes((pretrained_dir / name).read_bytes())
+    manifest = json.loads((pretrained_dir / "manifest.json").read_text())
+    for key in ("prior", "prediction", "filter_at"):
+        del manifest["config"]["clear"][key]
+    del manifest["config"]["off_grid"]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    assert load_classifiers(old).mismatch(CLEARConfig()) is None
+    assert load_classifiers(old).mismatch(CLEARConfig(prior="uniform")) is not None

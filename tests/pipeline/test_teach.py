@@ -13,27 +13,22 @@ from pipeline.study import load_study
 from pipeline.teach import DELTA_OF_ANSWER, TeachLearner, TeachPlan, TeachSettings, plan_for, plan_from_dict, \
     session_seed
 from pipeline.task import ReachTask
-from pipeline.teacher import FEEDBACK_RATE, teacher_feedback
+from pipeline.teacher import teacher_feedback
+from tests.pipeline.test_engine_equivalence import teach_like_the_engine
 
 HUMAN_TASK = ReachTask(grid=6, start=(0, 2), goal=(2, 1), distractor=(2, 3), steps=7)
+# The defaults, then the options the teach copy of the learner used to ignore (issue 20).
 AGENTS = [AgentSpec("q"), AgentSpec("ps", C=0.25), AgentSpec("ps", C=0.9), AgentSpec("clear"),
           AgentSpec("clear", clear=CLEARConfig(features="raw", before_training="keep", initial_r="zero",
-                                               first_episode_label="skip"))]
-
-
-def teach_like_the_engine(plan: TeachPlan, seed: int, feedback_rate: float = FEEDBACK_RATE) -> TeachLearner:
-    """Answer every taught step as the engine's simulated teacher would: its verdict when the
-    step's feedback uniform is below the rate, no answer otherwise."""
-    teacher = teacher_feedback(plan.task)
-    learner = TeachLearner(plan, seed)
-    while not learner.done_:
-        speaks = learner.feedback_uniform_ < feedback_rate
-        learner.answer(int(teacher[learner.state_, learner.action_]) if speaks else 0)
-    return learner
+                                               first_episode_label="skip")),
+          AgentSpec("clear", clear=CLEARConfig(prior="uniform")), AgentSpec("clear", clear=CLEARConfig(prediction="sample")),
+          AgentSpec("clear", clear=CLEARConfig(filter_at="arrival"))]
 
 
 @pytest.mark.parametrize("kernel", KERNELS)
-@pytest.mark.parametrize("task", [HUMAN_TASK, ReachTask(grid=5, distractor=(0, 4))], ids=["human-6x6", "5x5"])
+@pytest.mark.parametrize("task", [HUMAN_TASK, ReachTask(grid=5, distractor=(0, 4)),
+                                  ReachTask(grid=5, distractor=(0, 4), off_grid="slide")],
+                         ids=["human-6x6", "5x5", "5x5-slide"])
 def test_the_teaching_learner_equals_the_engine_and_the_reference(task, kernel):
     episodes, seed = 30, 7
     batch = run_batch(task, AGENTS, 1, episodes, seed, kernel=kernel)
@@ -44,8 +39,8 @@ def test_the_teaching_learner_equals_the_engine_and_the_reference(task, kernel):
         if agent.kind == "clear":
             np.testing.assert_array_equal(learner.model_.feature_count_, batch.classifiers[i].feature_count_)
             np.testing.assert_array_equal(learner.model_.class_count_, batch.classifiers[i].class_count_)
-    # the comparison is not between constants: the learners differ
-    assert len({batch.returns[i, 0].tobytes() for i in range(len(AGENTS))}) >= 4
+    # the comparison is not between constants: the learners differ, each CLEAR option too
+    assert len({batch.returns[i, 0].tobytes() for i in range(len(AGENTS))}) >= 6
 
 
 def test_unsupervised_episodes_are_the_engine_without_feedback():
@@ -157,3 +152,50 @@ def test_the_teach_study_toml(tmp_path):
     bad.write_text(text.replace('id = "clear-paper-6x6"', 'id = "x"\nmode = "teach"') + "\n[teach]\nlearner = 'sarsa'\n")
     with pytest.raises(ValueError, match="teach.learner"):
         load_study(bad)
+
+
+def test_a_pretrained_classifier_runs_under_the_plans_prior():
+    # The teach copy of the learner used to give every pretrained classifier a fitted prior.
+    pretrained = teach_like_the_engine(TeachPlan(HUMAN_TASK, AgentSpec("clear"), 20, 0), 5).model_
+    counts = (pretrained.class_count_[0], pretrained.feature_count_[0])
+    uniform = AgentSpec("clear", clear=CLEARConfig(prior="uniform"))
+    primed = TeachLearner(TeachPlan(HUMAN_TASK, uniform, 2, 0), 2, counts).model_
+    np.testing.assert_array_equal(primed.class_log_prior_, np.full((1, 3), -np.log(3)))
+    fitted = TeachLearner(TeachPlan(HUMAN_TASK, AgentSpec("clear"), 2, 0), 2, counts).model_
+    assert not np.allclose(fitted.class_log_prior_, -np.log(3))
+
+
+def test_the_teach_table_names_clears_options():
+    settings = TeachSettings(clear={"prior": "uniform", "prediction": "sample", "filter_at": "arrival"})
+    plan = plan_for(settings, 6, (0, 2), (2, 1), (2, 3), 7)
+    assert (plan.agent.clear.prior, plan.agent.clear.prediction, plan.agent.clear.filter_at) == (
+        "uniform", "sample", "arrival")
+    assert plan.agent.clear.C == settings.C == 0.8
+    assert plan.options() == {"learner": "clear", "C": 0.8, "features": "onehot", "before_training": "discard",
+                              "initial_r": "observed", "first_episode_label": "rule", "prior": "uniform",
+                              "prediction": "sample", "filter_at": "arrival", "off_grid": "stay"}
+    assert plan_for(TeachSettings(learner="ps", C=0.25), 6, (0, 2), (2, 1), (2, 3), 7).options() == {
+        "learner": "ps", "C": 0.25, "off_grid": "stay"}
+    assert plan_from_dict(plan.to_dict()) == plan
+    slide = TeachPlan(ReachTask(grid=5, off_grid="slide"), plan.agent, 2, 0)
+    assert plan_from_dict(slide.to_dict()).task.off_grid == "slide"
+    stored_before = slide.to_dict()
+    del stored_before["task"]["off_grid"]  # plans stored before the task's off_grid was kept
+    assert plan_from_dict(stored_before).task.off_grid == "stay"
+    for bad in ({"prior": "flat"}, {"C": 0.5}):
+        with pytest.raises(ValueError):
+            TeachSettings(clear=bad)
+
+
+def test_clears_options_in_the_teach_toml_and_the_digest(tmp_path):
+    text = open("pipeline/studies/paper-teach.toml").read()
+    study = load_study("pipeline/studies/paper-teach.toml")
+    path = tmp_path / "teach.toml"
+    path.write_text(text + "\n[teach.clear]\nprior = 'fitted'\n")
+    assert load_study(path).digest() == study.digest()  # the defaults written out: the same study
+    path.write_text(text + "\n[teach.clear]\nprior = 'uniform'\nfilter_at = 'arrival'\n")
+    changed = load_study(path)
+    assert changed.teach.clear.prior == "uniform" and changed.digest() != study.digest()
+    path.write_text(text + "\n[teach.clear]\nprior = 'flat'\n")
+    with pytest.raises(ValueError, match="teach.clear.prior"):
+        load_study(path)
