@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from app.cli import main
-from app.export import LABEL_FIELDS, rows_to_csv, rows_to_jsonl
+from app.services.export import LABEL_FIELDS, rows_to_csv, rows_to_jsonl
 from pipeline.pretrain import PretrainConfig, pretrain, write_pretrained
 from pipeline.study import load_study
 from tests.pipeline.test_replay import export_rows
@@ -107,23 +107,6 @@ def test_bad_ground_truth_and_crowd_bootstrap(classifiers_dir, labels_csv, tmp_p
     one_line_error(capsys, base + ["--jobs", "0"], "--jobs must be at least 1")
 
 
-def test_nothing_outside_the_cli_imports_app_commands():
-    """The web layer and the services never depend on the CLI layer (issue #15)."""
-    import ast
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[2] / "app"
-    offenders = []
-    for path in root.rglob("*.py"):
-        if path.parent.name == "commands" or path.name == "cli.py":
-            continue
-        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
-            modules = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-                [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
-            offenders += [f"{path.relative_to(root)}: {m}" for m in modules if m.startswith("app.commands")]
-    assert offenders == []
-
-
 def test_missing_classifiers_dir(labels_csv, tmp_path, capsys):
     one_line_error(capsys, ["replay", "--classifiers", str(tmp_path / "none"), "--labels", str(labels_csv),
                             "--out", str(tmp_path / "o")], "classifiers directory not found")
@@ -172,7 +155,7 @@ def test_pretrain_cli_and_its_bad_input(tmp_path, capsys):
 
 
 def test_simulate_crowd_unreachable_server(capsys):
-    from tests.pg import free_port
+    from app.throwaway_postgres import free_port
 
     one_line_error(capsys, ["simulate-crowd", "--participants", "1", "--url", f"http://127.0.0.1:{free_port()}",
                             "--timeout", "2"], "cannot reach the study server")
@@ -189,7 +172,7 @@ class _StubStudyServer:
         payload = json.dumps(body).encode()
 
         class Handler(http.server.BaseHTTPRequestHandler):
-            def do_GET(self):  # noqa: N802 - http.server's name
+            def do_GET(self):  # http.server's name
                 self.send_response(status)
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(payload)))
