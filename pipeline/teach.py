@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
 from pipeline.engine import AgentSpec
@@ -44,12 +44,20 @@ from pipeline.task import ReachTask
 DELTA_OF_ANSWER: dict[str, int] = {"good": 1, "bad": -1, "none": 0}
 
 
-#: The ``[teach.clear]`` table: CLEAR's named options (:data:`pipeline.clear.CLEAR_OPTIONS`,
-#: each defaulting to its first value), the same ones ``simulate`` and ``pretrain`` take as flags.
-TeachCLEAROptions = create_model(
-    "TeachCLEAROptions", __config__=ConfigDict(frozen=True, extra="forbid"),
-    **{name: (Literal[values], Field(default=values[0], description=f"pipeline.clear.CLEARConfig.{name}"))
-       for name, values in CLEAR_OPTIONS.items()})  # type: ignore[call-overload]
+class TeachCLEAROptions(BaseModel):
+    """The ``[teach.clear]`` table: CLEAR's named options, the same ones ``simulate`` and
+    ``pretrain`` take as flags (:class:`pipeline.clear.CLEARConfig` argues each; the first
+    value of :data:`pipeline.clear.CLEAR_OPTIONS` is the default, tested to match)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    features: Literal["onehot", "raw"] = "onehot"
+    before_training: Literal["discard", "keep"] = "discard"
+    initial_r: Literal["observed", "zero"] = "observed"
+    first_episode_label: Literal["rule", "skip"] = "rule"
+    prior: Literal["fitted", "uniform"] = "fitted"
+    prediction: Literal["argmax", "sample"] = "argmax"
+    filter_at: Literal["request", "arrival"] = "request"
 
 
 class TeachSettings(BaseModel):
@@ -75,7 +83,7 @@ class TeachSettings(BaseModel):
         default=None, description="a `clear-study pretrain` output directory; each session starts from one of them")
     seed: int = Field(default=0, ge=0, description="root seed; each session's seed derives from it")
     allow_no_answer: bool = Field(default=True, description="offer 'No answer' (no feedback on this move)")
-    clear: TeachCLEAROptions = Field(  # type: ignore[valid-type]
+    clear: TeachCLEAROptions = Field(
         default_factory=TeachCLEAROptions, description="CLEAR's named options (learner clear); a pretrained "
         "classifier must have been trained with the same ones")
 

@@ -156,7 +156,7 @@ class CLEAR(PolicyShaping):
 
     def begin_episode(self) -> int:
         s = super().begin_episode()
-        if self._sampled:  # number t·A + a draws pred_s of (s_t, a) at step t
+        if self._pred_rng is not None:  # number t·A + a draws pred_s of (s_t, a) at step t
             self._u_pred = self._pred_rng.random(self.task.n_steps * self.task.n_actions)
         return s
 
@@ -165,7 +165,7 @@ class CLEAR(PolicyShaping):
         u = self._u_pred[t * n_actions:(t + 1) * n_actions] if self._sampled else None
         return self.classifier_.predictions(s, u)
 
-    def told(self, s: int, t: int) -> np.ndarray | None:
+    def told(self, s: int, t: int) -> np.ndarray:
         """CLEAR's filtered Δ for every action in state s at step t (Section III-A)."""
         config = self.config
         arrival = config.filter_at == "arrival"

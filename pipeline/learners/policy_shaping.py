@@ -24,12 +24,12 @@ class PolicyShaping(QLearning):
         self.delta_ = np.zeros((task.n_states, task.n_actions))
         self._logit_c = logit(agent.trust)
 
-    def told(self, s: int, t: int) -> np.ndarray | None:
-        return self.delta_[s]
+    def told(self, s: int, t: int) -> np.ndarray:
+        return np.asarray(self.delta_[s])
 
     def log_weights(self, s: int, t: int) -> np.ndarray:
-        self.told_ = self.told(s, t)
-        return policy_shaping_log_weights(self.Q_[s], self.tau_, self.told_, self._logit_c)
+        told = self.told_ = self.told(s, t)
+        return policy_shaping_log_weights(self.Q_[s], self.tau_, told, self._logit_c)
 
     def step(self, s: int, a: int, t: int, r: float, s_next: int, terminal: bool, f: int) -> None:
         self.delta_[s, a] += f

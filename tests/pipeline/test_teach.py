@@ -199,3 +199,14 @@ def test_clears_options_in_the_teach_toml_and_the_digest(tmp_path):
     path.write_text(text + "\n[teach.clear]\nprior = 'flat'\n")
     with pytest.raises(ValueError, match="teach.clear.prior"):
         load_study(path)
+
+
+def test_the_teach_tables_options_are_clears():
+    from typing import get_args
+
+    from pipeline.clear import CLEAR_OPTIONS
+    from pipeline.teach import TeachCLEAROptions
+
+    fields = TeachCLEAROptions.model_fields
+    assert {name: get_args(f.annotation) for name, f in fields.items()} == CLEAR_OPTIONS
+    assert {name: f.default for name, f in fields.items()} == {name: v[0] for name, v in CLEAR_OPTIONS.items()}
