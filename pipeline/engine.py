@@ -31,6 +31,7 @@ import json
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.special import log_expit, logit
@@ -38,6 +39,7 @@ from scipy.special import log_expit, logit
 from pipeline.clear import (CLEARConfig, SLOPE_SIGN, encode_sparse, episode_label, log_likelihood_tables, n_features,
                             sample_prediction)
 from pipeline.nb import CLEAR_CLASSES, FALL, STAGNATE, BatchedMultinomialNB
+from pipeline.numpy_step import NumpyStep
 from pipeline.policy import feedback_log_probs
 from pipeline.task import ReachTask
 from pipeline.teacher import FEEDBACK_RATE, teacher_feedback, true_feedback
@@ -316,6 +318,39 @@ class _ClearRows:
                          model.class_count_, task.grid, task.n_actions, self.by_state, self.by_action, self.trained)
 
 
+class TaskArrays(NamedTuple):
+    """A task as the kernels read it: by pair s·A + a, and its sizes."""
+
+    starts: np.ndarray
+    """``(n_starts,)`` the start states."""
+    next_state: np.ndarray
+    """``(S·A,)`` the state each pair leads to."""
+    reward_of_pair: np.ndarray
+    """``(S·A,)`` the reward of entering it."""
+    teacher: np.ndarray
+    """``(S·A,)`` int32 the simulated teacher's ±1."""
+    agrees: np.ndarray
+    """``(S·A,)`` bool: the teacher agrees with the true-goal oracle."""
+    truth: np.ndarray
+    """``(S·A,)`` the true-goal oracle's ±1."""
+    goal: int
+    end_at_goal: bool
+    n_states: int
+    n_actions: int
+    n_steps: int
+
+
+def task_arrays(task: ReachTask) -> TaskArrays:
+    """The kernels' view of ``task``."""
+    next_state = task.next_state.ravel()
+    teacher, truth = teacher_feedback(task), true_feedback(task)
+    return TaskArrays(starts=task.start_states, next_state=next_state,
+                      reward_of_pair=task.reward[next_state],  # the reward depends on the cell entered
+                      teacher=teacher.ravel().astype(np.int32), agrees=(teacher == truth).ravel(), truth=truth.ravel(),
+                      goal=task.state_index(task.goal_cell), end_at_goal=task.end_at_goal, n_states=task.n_states,
+                      n_actions=task.n_actions, n_steps=task.n_steps)
+
+
 def _line_width(n_actions: int) -> int:
     """Float64 slots per table line: Q (A), V (1) and Δ (A int32 = ⌈A/2⌉ slots), rounded up
     to whole 64-byte cache lines."""
@@ -393,16 +428,8 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     after row. "numpy" runs the steps below as whole-batch numpy operations and needs no
     compiler.
 
-    With ``kernel="numpy"``, each step does, for all rows at once, what :mod:`pipeline.reference` does for one:
-    Pr_p from Q and log Pr_c (the formulas of :mod:`pipeline.policy`, with the same
-    floating-point operations), inverse-CDF sampling, the transition, the teacher's
-    feedback and the Q update. Work is done only where it changes something: Q-learning
-    rows (C = 0.5, log Pr_c constant) skip Policy Shaping, whose shifts are exact no-ops
-    for them; Policy Shaping rows look log Pr_c(Δ) up in a table of every reachable
-    integer Δ (same bits as computing it); V[s] = max_a Q[s, a] is kept per state, so
-    the Boltzmann shift and the bootstrap are single gathers; CLEAR's log likelihood is
-    split into per-state and per-action tables, rebuilt once per episode after
-    training; feedback counts and returns are summed once per episode.
+    With ``kernel="numpy"`` an episode is :meth:`pipeline.numpy_step.NumpyStep.run_episode`:
+    whole-batch numpy operations, what the steppers of :mod:`pipeline.learners` do for one row.
     """
     agents = list(agents)
     if not agents:
@@ -434,16 +461,11 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     row_spec = [agents[i] for i in np.repeat(np.array(order), runs)]
     n_clear = sum(spec.kind == "clear" for spec in row_spec)
     n_told = n_clear + sum(spec.kind == "ps" for spec in row_spec)
-    n_ps = n_told - n_clear
 
     S, A, T = task.n_states, task.n_actions, task.n_steps
-    next_state = task.next_state.ravel()  # by pair s·A + a
-    reward_of_pair = task.reward[next_state]  # the reward depends on the cell entered
-    teacher = teacher_feedback(task).ravel().astype(np.int32)
-    agrees = (teacher_feedback(task) == true_feedback(task)).ravel()
-    truth = true_feedback(task).ravel()  # by pair s·A + a: the true-goal oracle's ±1
-    starts = task.start_states
-    goal = task.state_index(task.goal_cell)
+    k = task_arrays(task)
+    next_state, reward_of_pair, teacher, agrees, truth, starts, goal = (
+        k.next_state, k.reward_of_pair, k.teacher, k.agrees, k.truth, k.starts, k.goal)
 
     alpha = _same_for_all(np.array([a.alpha for a in row_spec]))
     gamma = _same_for_all(np.array([a.gamma for a in row_spec]))
@@ -460,12 +482,7 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     # rewritten from the state's Q values after each update.
     width = _line_width(A)
     table = _aligned_zeros((n_rows * S, width))
-    table_flat = table.reshape(-1)
-    v_flat = table_flat[A:]  # v_flat[line·width] = V of that line
     delta_offset = 2 * (A + 1)  # Δ(s, a) is int32 number delta_offset + a of the line
-    delta_flat = table.view(np.int32).reshape(-1)[delta_offset:]  # delta_flat[2·line·width + a]
-    row_lines = np.arange(n_rows) * S
-    column_of = np.arange(n_rows)  # row i's entry of action a in an (A, rows) block: a·rows + i
     can_rule_out = bool(np.isinf(logit_c[:n_told]).any())  # only C = 0 or 1 gives Pr_c = 0
     # log Pr_c(Δ) for every integer Δ a run can reach, per distinct C of the told rows: a
     # lookup gives the same bits as evaluating log_expit(Δ·logit C). Told row i's Δ = 0 is
@@ -480,7 +497,7 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
                        kernel) if n_clear else None
     if kernel == "numba":
         try:
-            from pipeline.kernel import run_episode
+            from pipeline.kernel import EpisodeArrays, run_episode
         except ImportError as error:  # numba is a dependency, but a platform may lack a build of it
             raise ValueError(f"kernel 'numba' is not available ({error}); use kernel 'numpy'") from error
 
@@ -517,7 +534,6 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     # than one large block, at the cost of one more call per row and block.
     block = max(1, min(episodes, (1 << 20) // (n_rows * draws_per_episode)))
     drawn = np.empty((n_rows, block * draws_per_episode))  # each row's stream, in order
-    u = np.empty((draws_per_episode, n_rows))  # this episode's draws, draw-major
 
     returns = np.zeros((n_rows, episodes))
     given = np.zeros(n_rows, dtype=np.int64)
@@ -527,22 +543,25 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     traj_states = np.zeros((T + 1, n_rows), dtype=np.int64)  # s_0 .. s_T
     traj_actions = np.zeros((T, n_rows), dtype=np.int64)
     traj_pairs = np.zeros((T, n_rows), dtype=np.int64)  # s_t·A + a_t
-    traj_rewards = np.zeros((T, n_rows))
     traj_valid = np.ones((T, n_rows), dtype=bool)
-    gathered = np.empty((n_rows, width))
-    gathered_v = gathered[:, A]
-    gathered_delta = gathered.view(np.int32)[:n_told, delta_offset:delta_offset + A].T  # (A, told rows)
-    q_s = np.empty((A, n_rows))
-    q_s_flat = q_s.reshape(-1)
-    v_s = np.empty(n_rows)
-    log_w = np.empty((A, n_rows))
-    below = np.empty((max(A - 1, 0), n_rows), dtype=bool)
-    lpc_s = np.empty((A, n_told))
-    lpc_max = np.empty(n_told)
-    told_max = np.empty(n_told)
-    if n_ps:
-        lookup_index = np.empty((A, n_ps), dtype=np.intp)
-        lpc_ps = np.empty((A, n_ps))
+    if kernel == "numpy":
+        numpy_step = NumpyStep(k, table, delta_offset, n_told, n_clear, clear, told_lookup, told_base, can_rule_out,
+                               alpha, gamma, feedback_rate, {
+                                   "returns": returns, "given": given, "agreeing": agreeing, "passed": passed,
+                                   "passed_agreeing": passed_agreeing, "traj_states": traj_states,
+                                   "traj_actions": traj_actions, "traj_pairs": traj_pairs, "traj_valid": traj_valid})
+    if kernel == "numba":  # updated in place between episodes (row_tau, u_pred, CLEAR's tables)
+        arrays = EpisodeArrays(
+            drawn=drawn, starts=starts, feedback_rate=float(feedback_rate), next_state=next_state,
+            reward_of_pair=reward_of_pair, teacher=teacher, agrees=agrees, truth=truth, goal=goal,
+            end_at_goal=task.end_at_goal, n_states=S, n_actions=A, table=table, delta32=delta32,
+            delta_offset=delta_offset, n_told=n_told, n_clear=n_clear, tau=row_tau, alpha=row_alpha,
+            gamma=row_gamma, log_pc_lookup=told_lookup, lookup_base=told_base, by_state=by_state,
+            by_action=by_action, clear_trained=clear_trained, keep_untrained=keep_untrained, add_scale=add_scale,
+            add_by_division=add_by_division, logit_c=clear_logit_c, cached_in=cached_in, cached_sign=cached_sign,
+            cached_log_pc0=cached_log_pc0, sampled=sampled, arrival=arrival, u_pred=u_pred,
+            traj_states=traj_states, traj_actions=traj_actions, traj_pairs=traj_pairs, traj_valid=traj_valid,
+            returns=returns, given=given, agreeing=agreeing, passed=passed, passed_agreeing=passed_agreeing)
 
     for episode in range(episodes):
         b = episode % block
@@ -556,130 +575,11 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
             if isinstance(tau, float):
                 row_tau.fill(tau)
             else:
-                row_tau = tau
-            run_episode(episode, drawn, b * draws_per_episode, starts, feedback_rate,
-                        table, delta32, delta_offset, S, A, n_told, n_clear, next_state, reward_of_pair,
-                        teacher, agrees, goal, task.end_at_goal, row_tau, row_alpha, row_gamma,
-                        told_lookup, told_base, by_state, by_action, clear_trained, keep_untrained,
-                        add_scale, add_by_division, clear_logit_c, cached_in, cached_sign, cached_log_pc0,
-                        sampled, arrival, u_pred, truth, traj_states, traj_actions, traj_pairs, traj_valid,
-                        returns, given, agreeing, passed, passed_agreeing)
+                row_tau[:] = tau
+            run_episode(episode, b * draws_per_episode, arrays)
         else:
-            np.copyto(u, drawn[:, b * draws_per_episode:(b + 1) * draws_per_episode].T)
-            s = traj_states[0]
-            s[:] = starts[np.minimum((u[0] * starts.size).astype(np.int64), starts.size - 1)]
-            gives = u[2::2] < feedback_rate  # (T, rows): does the teacher speak at step t
-            if task.end_at_goal:
-                active = np.ones(n_rows, dtype=bool)
-            lines = row_lines + s
-            line_starts = lines * width
-            for t in range(T):
-                np.take(table, lines, axis=0, out=gathered, mode="clip")
-                np.copyto(q_s, gathered[:, :A].T)
-                # Boltzmann: (Q - max Q)/τ, the maximum being V (policy.boltzmann_log_weights).
-                np.subtract(q_s, gathered_v, out=log_w)
-                log_w /= tau
-                if n_told:
-                    # Pr_p ∝ Pr_q·Pr_c in log space, each part shifted to a maximum of 0
-                    # (policy.policy_shaping_log_weights, operation for operation). For
-                    # Q-learning rows log Pr_c is the same for every action, so both shifts
-                    # leave their log weights unchanged and are skipped.
-                    if n_ps:
-                        np.add(gathered_delta[:, n_clear:], told_base[n_clear:], out=lookup_index)
-                        np.take(told_lookup, lookup_index, out=lpc_ps, mode="clip")
-                        lpc_s[:, n_clear:] = lpc_ps
-                    if clear is not None:
-                        clear.log_feedback_weights(lines[:n_clear], gathered_delta[:, :n_clear], lpc_s[:, :n_clear],
-                                                   u_pred[:, t * A:(t + 1) * A].T if pred_streams else None)
-                    # What the learner is told: one value per action; count the non-zero ones
-                    # and those whose sign is the true-goal oracle's.
-                    told_value = np.empty((A, n_told))
-                    told_value[:, n_clear:] = gathered_delta[:, n_clear:]
-                    if clear is not None:
-                        told_value[:, :n_clear] = clear.value
-                    used = told_value != 0
-                    if task.end_at_goal:
-                        used &= active[:n_told]
-                    passed[:n_told] += used.sum(axis=0)
-                    right = np.sign(told_value) == truth.reshape(S, A)[s[:n_told]].T
-                    passed_agreeing[:n_told] += (used & right).sum(axis=0)
-                    np.max(lpc_s, axis=0, out=lpc_max)
-                    if can_rule_out and np.isneginf(lpc_max).any():
-                        ruled_out = np.isneginf(lpc_max)
-                        lpc_s[:, ruled_out] = 0.0
-                        lpc_max[ruled_out] = 0.0
-                    lpc_s -= lpc_max
-                    told_w = log_w[:, :n_told]
-                    told_w += lpc_s
-                    np.max(told_w, axis=0, out=told_max)
-                    told_w -= told_max
-                # Inverse-CDF sampling (policy.sample_from_log_weights). The last cumulative
-                # weight is the total, which always exceeds u·total, so it is not compared.
-                cumulative = np.exp(log_w, out=log_w)
-                for k in range(1, A):  # = np.cumsum(axis=0), same additions, several times faster
-                    np.add(cumulative[k - 1], cumulative[k], out=cumulative[k])
-                threshold = u[1 + 2 * t] * cumulative[-1]
-                np.less_equal(cumulative[:-1], threshold, out=below)
-                a = np.add.reduce(below, axis=0, dtype=np.intp, out=traj_actions[t])
-
-                pair = np.multiply(s, A, out=traj_pairs[t])
-                pair += a
-                s_next = np.take(next_state, pair, out=traj_states[t + 1], mode="clip")
-                r = np.take(reward_of_pair, pair, out=traj_rewards[t], mode="clip")
-                cell = line_starts + a  # Q(s, a) in table_flat
-                # The teacher speaks with probability feedback_rate; Δ follows. Rows without
-                # feedback add 0, which avoids compressing the batch to the rows that got feedback.
-                give = gives[t]
-                if task.end_at_goal:
-                    give &= active
-                if n_told:
-                    told_cell = cell[:n_told] + line_starts[:n_told]  # Δ(s, a) in delta_flat
-                    feedback = np.take(teacher, pair[:n_told], mode="clip")
-                    if clear is not None and clear.any_arrival:  # arrival rows store the filtered signal
-                        feedback[:n_clear] = np.where(clear.arrival, clear.filtered_signal(a[:n_clear], feedback[:n_clear]),
-                                                      feedback[:n_clear])
-                    feedback *= give[:n_told]
-                    feedback += np.take(delta_flat, told_cell, mode="clip")
-                    # np.put, not delta_flat[...] = : item assignment into this offset int32 view
-                    # takes a slow path (about 7x slower here); the values written are the same.
-                    np.put(delta_flat, told_cell, feedback, mode="clip")
-                # Q-learning; V[s'] is read before V[s] is rewritten (s' may equal s).
-                next_lines = row_lines + s_next
-                next_starts = next_lines * width
-                bootstrap = np.take(v_flat, next_starts, mode="clip")
-                if task.end_at_goal:
-                    terminal = s_next == goal
-                    target = np.where(terminal, r, r + gamma * bootstrap)
-                else:
-                    bootstrap *= gamma
-                    target = np.add(r, bootstrap, out=bootstrap)
-                entry = a * n_rows
-                entry += column_of
-                q_sa = np.take(q_s_flat, entry, mode="clip")
-                target -= q_sa
-                target *= alpha
-                updated = np.add(q_sa, target, out=target)
-                if task.end_at_goal:
-                    updated = np.where(active, updated, q_sa)
-                table_flat[cell] = updated
-                q_s_flat[entry] = updated
-                np.max(q_s, axis=0, out=v_s)
-                v_flat[line_starts] = v_s
-
-                if task.end_at_goal:
-                    traj_valid[t] = active
-                    np.copyto(s_next, np.where(active, s_next, s))
-                    active &= ~terminal
-                    lines = row_lines + s_next
-                    line_starts = lines * width
-                else:
-                    lines, line_starts = next_lines, next_starts
-                s = s_next
-            if task.end_at_goal:
-                traj_rewards *= traj_valid  # steps after the goal add nothing (r·0 = 0; rewards are finite)
-            np.add.reduce(traj_rewards, axis=0, out=returns[:, episode], initial=0.0)
-            given += gives.sum(axis=0)
-            agreeing += (gives & agrees[traj_pairs]).sum(axis=0)
+            numpy_step.run_episode(episode, drawn[:, b * draws_per_episode:(b + 1) * draws_per_episode], tau,
+                                   u_pred if pred_streams else None)
         if isinstance(tau, float):
             tau *= tau_decay
         else:

@@ -30,6 +30,7 @@ multiply-add. This module relies on that.
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
@@ -45,18 +46,29 @@ def _log_expit(x: float) -> float:
     return -math.log1p(math.exp(-x))
 
 
-@njit(cache=True, nogil=True)
-def run_episode(episode, drawn, draw_offset, starts, feedback_rate,
-                table, delta32, delta_offset, n_states, n_actions, n_told, n_clear,
-                next_state, reward_of_pair, teacher, agrees, goal, end_at_goal,
-                tau, alpha, gamma, log_pc_lookup, lookup_base,
-                by_state, by_action, clear_trained, keep_untrained, add_scale, add_by_division, logit_c,
-                cached_in, cached_sign, cached_log_pc0, sampled, arrival, u_pred, truth,
-                traj_states, traj_actions, traj_pairs, traj_valid,
-                returns, given, agreeing, passed, passed_agreeing):  # pragma: no cover - compiled
-    """Run episode ``episode`` (from 0) of every row; see :func:`pipeline.engine.run_batch`.
+#: The arrays and settings of one batch that :func:`run_episode` reads and writes, by name
+#: (a namedtuple: numba passes it as one typed struct, at the cost of positional arguments).
+EpisodeArrays = namedtuple("EpisodeArrays", [
+    # the task (by pair s·A + a) and the random draws
+    "drawn", "starts", "feedback_rate", "next_state", "reward_of_pair", "teacher", "agrees", "truth", "goal",
+    "end_at_goal", "n_states", "n_actions",
+    # the rows: Q/V/Δ table, learning settings, Policy Shaping's log Pr_c lookup
+    "table", "delta32", "delta_offset", "n_told", "n_clear", "tau", "alpha", "gamma", "log_pc_lookup", "lookup_base",
+    # CLEAR's rows (pipeline.engine._ClearRows) and the per-episode prediction cache
+    "by_state", "by_action", "clear_trained", "keep_untrained", "add_scale", "add_by_division", "logit_c",
+    "cached_in", "cached_sign", "cached_log_pc0", "sampled", "arrival", "u_pred",
+    # written: the trajectories (for CLEAR's training), the returns and the feedback counts
+    "traj_states", "traj_actions", "traj_pairs", "traj_valid", "returns", "given", "agreeing", "passed",
+    "passed_agreeing",
+])
 
-    Row i's draws for this episode are ``drawn[i, draw_offset:draw_offset + 1 + 2·T]``:
+
+@njit(cache=True, nogil=True)
+def run_episode(episode, draw_offset, k):  # pragma: no cover - compiled
+    """Run episode ``episode`` (from 0) of every row; ``k`` an :class:`EpisodeArrays`
+    (see :func:`pipeline.engine.run_batch`).
+
+    Row i's draws for this episode are ``k.drawn[i, draw_offset:draw_offset + 1 + 2·T]``:
     the start cell, then per step the action uniform and the feedback uniform.
     ``table`` ``(rows·S, width)``: line i·S + s holds Q(s, ·), then V(s) at column A;
     ``delta32`` is the same memory as int32, Δ(s, a) at column ``delta_offset + a``.
@@ -69,6 +81,17 @@ def run_episode(episode, drawn, draw_offset, starts, feedback_rate,
     ``given``/``agreeing``/``passed``/``passed_agreeing`` are incremented (``truth``: the
     true-goal oracle's ±1 by pair). ``cached_*``: see :func:`_clear_predict`.
     """
+    drawn, starts, feedback_rate = k.drawn, k.starts, k.feedback_rate
+    next_state, reward_of_pair, teacher, agrees, truth = k.next_state, k.reward_of_pair, k.teacher, k.agrees, k.truth
+    goal, end_at_goal, n_states, n_actions = k.goal, k.end_at_goal, k.n_states, k.n_actions
+    table, delta32, delta_offset, n_told, n_clear = k.table, k.delta32, k.delta_offset, k.n_told, k.n_clear
+    tau, alpha, gamma, log_pc_lookup, lookup_base = k.tau, k.alpha, k.gamma, k.log_pc_lookup, k.lookup_base
+    by_state, by_action, clear_trained, keep_untrained = k.by_state, k.by_action, k.clear_trained, k.keep_untrained
+    add_scale, add_by_division, logit_c = k.add_scale, k.add_by_division, k.logit_c
+    cached_in, cached_sign, cached_log_pc0 = k.cached_in, k.cached_sign, k.cached_log_pc0
+    sampled, arrival, u_pred = k.sampled, k.arrival, k.u_pred
+    traj_states, traj_actions, traj_pairs, traj_valid = k.traj_states, k.traj_actions, k.traj_pairs, k.traj_valid
+    returns, given, agreeing, passed, passed_agreeing = k.returns, k.given, k.agreeing, k.passed, k.passed_agreeing
     n_rows = table.shape[0] // n_states
     n_steps = traj_actions.shape[0]
     n_starts = starts.shape[0]
