@@ -25,6 +25,8 @@ from pipeline.actions import ACTIONS, action_between
 from pipeline.teach import TeachSettings
 
 Cell = tuple[int, int]
+#: the two cubes' roles in a study
+ObjectRole = Literal["goal", "distractor"]
 
 
 class _Frozen(BaseModel):
@@ -44,6 +46,10 @@ Outcome = Literal["completed", "screened_out", "failed_checks"]
 #: The per-participant quality flags of :mod:`pipeline.quality`.
 FlagName = Literal["speeding", "straightlining", "failed_catch", "comprehension", "time_on_task", "low_agreement"]
 CODE_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+#: the study modes (app.modes has one record per name)
+ModeName = Literal["label", "teach"]
+#: the mode of a study whose TOML names none: the paper's labelling study
+DEFAULT_MODE: ModeName = "label"
 
 
 class StudyPath(_Frozen):
@@ -236,27 +242,28 @@ class StudyDefinition(_Frozen):
     goal: Cell
     distractor: Cell
     steps_per_episode: int = Field(ge=1, description="episode length of the pretraining task")
-    told_goal: Literal["distractor", "goal"] = "distractor"
+    told_goal: ObjectRole = "distractor"
     target_participants: int | None = Field(default=None, ge=1, description="participants to recruit (dashboard)")
     allow_not_sure: bool = False
-    objects: dict[Literal["goal", "distractor"], StudyObject]
+    objects: dict[ObjectRole, StudyObject]
     paths: tuple[StudyPath, ...] = Field(min_length=1)
     texts: StudyTexts
     consent: StudyConsent
     checks: StudyChecks = StudyChecks()
     platforms: StudyPlatforms = StudyPlatforms()
     camera: StudyCamera = StudyCamera()
-    mode: Literal["label", "teach"] = Field(
-        default="label", description="label: participants label the clips; teach: they teach a learner live")
+    mode: ModeName = Field(
+        default=DEFAULT_MODE, description="label: participants label the clips; teach: they teach a learner live")
     teach: TeachSettings | None = Field(default=None, description="the teach mode's settings (mode = 'teach')")
 
     @model_validator(mode="after")
     def _check(self) -> StudyDefinition:
         n = self.grid_size
-        if self.mode == "label" and self.teach is not None:
+        if self.mode == "teach":
+            if self.teach is None:
+                object.__setattr__(self, "teach", TeachSettings())
+        elif self.teach is not None:
             raise ValueError("a [teach] table needs mode = 'teach'")
-        if self.mode == "teach" and self.teach is None:
-            object.__setattr__(self, "teach", TeachSettings())
         for label, cell in (("start", self.start), ("goal", self.goal), ("distractor", self.distractor)):
             _check_cell(cell, n, label)
         if self.goal == self.distractor:
@@ -348,21 +355,21 @@ class StudyDefinition(_Frozen):
                 )
         return out
 
-    def objects_cell(self, which: Literal["goal", "distractor"]) -> Cell:
+    def objects_cell(self, which: ObjectRole) -> Cell:
         return self.goal if which == "goal" else self.distractor
 
     def digest(self) -> str:
         """SHA-256 of the canonical JSON of this definition (keys sorted).
 
-        A labelling study leaves out ``mode`` and ``teach``, so its digest (and the media
-        cached under it) is what it was before the teach mode existed; a teach study leaves
-        out ``teach.clear`` while it holds the defaults.
+        A study in the default mode (labelling) leaves out ``mode`` and ``teach``, so its
+        digest (and the media cached under it) is what it was before the teach mode existed;
+        a teach study leaves out ``teach.clear`` while it holds the defaults.
         """
         data = self.model_dump(mode="json")
-        if self.mode == "label":
+        if self.mode == DEFAULT_MODE:
             data.pop("mode")
             data.pop("teach")
-        elif data["teach"]["clear"] == TeachSettings().clear.model_dump(mode="json"):
+        elif data.get("teach") and data["teach"]["clear"] == TeachSettings().clear.model_dump(mode="json"):
             # likewise a teach study with CLEAR's default options keeps the digest it had
             # before [teach.clear] existed (the options change no video)
             data["teach"].pop("clear")

@@ -24,6 +24,7 @@ from datetime import datetime, UTC
 from sqlalchemy import func, select
 
 from app.models import Label, Participant, PlaybackFailure, StudyMeta
+from app.platforms import RAW_ID_COLUMNS, platform
 from app.services.participants import as_utc, effective_status, seconds_since
 from app.services.quality import rows_quality
 from pipeline.quality import FLAG_MEANINGS, FLAGS
@@ -45,11 +46,6 @@ PARTICIPANT_FIELDS = (
     *(f"flag_{name}" for name in FLAGS), "flags", "excluded", "exclusion_reasons",
 )
 PLAYBACK_FAILURE_FIELDS = ("participant", "platform", "study_digest", "clip", "path", "step", "reason", "created_at")
-RAW_ID_COLUMNS = {
-    "worker_id": "raw_worker_id", "assignment_id": "raw_assignment_id", "hit_id": "raw_hit_id",
-    "turk_submit_to": "raw_turk_submit_to", "prolific_pid": "raw_prolific_pid",
-    "study_id": "raw_prolific_study_id", "session_id": "raw_session_id", "pid": "raw_pid",
-}
 
 
 def export_label_rows(db, *, include_debug: bool = False, raw_ids: bool = False, abandon_minutes: int = 30,
@@ -150,7 +146,7 @@ def export_playback_failures(db, *, include_debug: bool = False, raw_ids: bool =
     for f, p in db.execute(select(PlaybackFailure, Participant).join(Participant, Participant.id == PlaybackFailure.participant_id)
                            .where(shown).order_by(PlaybackFailure.id)).all():
         action = actions[p.study_digest].get((f.clip, f.step))
-        person = {"pseudonym": p.pseudonym, "raw_ids": p.raw_ids or {}}
+        person = {"pseudonym": p.pseudonym, "platform": p.platform, "raw_ids": p.raw_ids or {}}
         out.append({"participant": _person(person, raw_ids), "platform": p.platform, "study_digest": p.study_digest,
                     "clip": f.clip, "path": action.path if action else "", "step": f.step, "reason": f.reason,
                     "created_at": _iso(f.created_at)})
@@ -190,7 +186,7 @@ def _check_columns(p: dict) -> dict:
 
 def _quality(studies: dict[str, StudyDefinition], participants: list[dict], labels: list) -> dict[int, dict]:
     """Participant id -> quality columns, each study definition's participants as one crowd."""
-    out = {}
+    out: dict[int, dict] = {}
     for digest, study in studies.items():
         group = [p for p in participants if p["study_digest"] == digest]
         if not group:
@@ -252,10 +248,10 @@ def _participants(db, include_debug: bool, abandon_minutes: int, now: datetime, 
         first_id = select(func.min(newest.c.id)).scalar_subquery()
         activity = activity.where(Label.participant_id >= first_id)
         query = query.where(Participant.id >= first_id).order_by(None).order_by(Participant.id.desc())
-    activity = activity.group_by(Label.participant_id).subquery()
+    per_participant = activity.group_by(Label.participant_id).subquery()
     query = (
-        query.add_columns(activity.c.n, activity.c.last)
-        .outerjoin(activity, activity.c.participant_id == Participant.id)
+        query.add_columns(per_participant.c.n, per_participant.c.last)
+        .outerjoin(per_participant, per_participant.c.participant_id == Participant.id)
     )
     out = []
     for p, n, last in db.execute(query).all():
@@ -299,10 +295,9 @@ def _studies_by_digest(db) -> dict[str, StudyDefinition]:
 
 
 def _person(p: dict, raw_ids: bool) -> str:
-    """The pseudonym, or with ``raw_ids`` the platform's own person ID when there is one."""
+    """The pseudonym, or with ``raw_ids`` the platform's own person ID (its person_field) when there is one."""
     if raw_ids:
-        raw = p["raw_ids"]
-        return raw.get("worker_id") or raw.get("prolific_pid") or raw.get("pid") or p["pseudonym"]
+        return platform(p["platform"]).person(p["raw_ids"]) or p["pseudonym"]
     return p["pseudonym"]
 
 
