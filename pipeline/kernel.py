@@ -6,7 +6,7 @@ random draws, CLEAR's naive Bayes counts and likelihood tables. Every row of a p
 row starts episode e + 1, and CLEAR trains between episodes, as in the numpy step. Within an episode the rows are independent, so
 :func:`run_episode` takes them one after the other, each through its T steps; there
 is no per-step interpreter overhead. It computes, in the same order, what the numpy
-step of :func:`pipeline.engine.run_batch` computes (``kernel="numpy"``). Only ``exp``
+step (:mod:`pipeline.numpy_step`, ``kernel="numpy"``) computes. Only ``exp``
 and ``log1p`` come from the C library instead of numpy's vector routines, so a weight
 may differ in its last bit.
 
