@@ -15,6 +15,7 @@ from sqlalchemy import func, select
 
 from app.cli import main
 from app.api.schemas import TeachAnswerIn, TeachStateOut
+from app.main import create_app
 from app.models import TeachEpisode, TeachFeedback, TeachSession
 from pipeline.teach import DELTA_OF_ANSWER, plan_from_dict, replay_answers
 from tests.app.test_strict_input import JSON_VALUES, accepted, accepted_from_json
@@ -398,7 +399,7 @@ def test_a_classifier_pretrained_under_other_options_is_refused_in_one_line(sett
     # before: a `--clear-prior uniform` classifier ran with the fitted prior, silently
     study = _with_teach(teach_study, classifiers=str(uniform_classifiers))
     with pytest.raises(ValueError, match=r"pretrained with prior 'uniform' \(here 'fitted'\); set \[teach.clear\]") as e:
-        create_app(settings, study=study, media=teach_media, atlas=teach_atlas)
+        create_app(settings, study=study, media=teach_media, assets=teach_atlas)
     assert "\n" not in str(e.value)
 
 
@@ -407,14 +408,14 @@ def test_a_classifier_pretrained_under_the_studys_options_starts_every_learner(s
     from pipeline.teach import TeachCLEAROptions
 
     study = _with_teach(teach_study, classifiers=str(uniform_classifiers), clear=TeachCLEAROptions(prior="uniform"))
-    application = create_app(settings, study=study, media=teach_media, atlas=teach_atlas)
+    application = create_app(settings, study=study, media=teach_media, assets=teach_atlas)
     try:
         with TestClient(application) as client:
             session, state = begin(client)
             answer(client, session, state, "good")
         stored = db.execute(select(TeachSession)).scalar_one()
         assert stored.classifier is not None and plan_from_dict(stored.plan).agent.clear.prior == "uniform"
-        learner = application.state.teach_runtime._slot(stored.participant_id).learner
+        learner = application.state.runtime._slot(stored.participant_id).learner
         np.testing.assert_array_equal(learner.model_.class_log_prior_, np.full((1, 3), -np.log(3)))
         np.testing.assert_array_equal(learner.model_.class_count_[0] >= np.array(stored.classifier["class_count"]),
                                       True)
