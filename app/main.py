@@ -34,7 +34,7 @@ from app.core.http import (BodyLimitMiddleware, DatabaseSlotsMiddleware, Securit
 from app.core.security import resolve_pseudonym_secret
 from app.services.dashboard import DashboardFigures
 from app.services.limits import SessionStartLimits
-from app.services.stores.base import stores_for
+from app.services.stores import stores_for
 from app.study_media import StudyMedia, find_rendered, load_media_set
 from app.services.study import RunningStudy, record_study
 from app.modes import mode_of, mode_serving
@@ -103,9 +103,10 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
                              "run `clear-study render` or start `clear-study serve` without --no-render")
     #: the state the mode's endpoints share (the teach mode's learners), or None
     app.state.runtime = mode.runtime(running, assets) if mode.runtime is not None else None
-    app.add_exception_handler(RequestValidationError, _validation_error)
-    app.add_exception_handler(StarletteHTTPException, _http_error)
-    app.openapi = lambda: plain_error_openapi(app)
+    # Starlette types a handler as taking any Exception, though it passes only the one registered
+    app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(StarletteHTTPException, _http_error)  # type: ignore[arg-type]
+    app.openapi = lambda: plain_error_openapi(app)  # type: ignore[method-assign]  # FastAPI's documented way to replace the schema
     # the last added is the outermost: security headers go on every response, a 500 included
     app.add_middleware(StorageFaultMiddleware)  # innermost: its 503s get the headers below
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.MAX_BODY_BYTES)
@@ -117,7 +118,7 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.mount("/media", StaticFiles(directory=media.directory), name="media")
-    if mode.render is not None:
+    if mode.render is not None and assets is not None:  # found above, or create_app refused
         app.mount(mode.render.url, StaticFiles(directory=assets.directory), name=mode.render.url.strip("/"))
     return app
 
