@@ -362,12 +362,17 @@ class StudyDefinition(_Frozen):
         """SHA-256 of the canonical JSON of this definition (keys sorted).
 
         A study in the default mode (labelling) leaves out ``mode`` and ``teach``, so its
-        digest (and the media cached under it) is what it was before the teach mode existed.
+        digest (and the media cached under it) is what it was before the teach mode existed;
+        a teach study leaves out ``teach.clear`` while it holds the defaults.
         """
         data = self.model_dump(mode="json")
         if self.mode == DEFAULT_MODE:
             data.pop("mode")
             data.pop("teach")
+        elif data.get("teach") and data["teach"]["clear"] == TeachSettings().clear.model_dump(mode="json"):
+            # likewise a teach study with CLEAR's default options keeps the digest it had
+            # before [teach.clear] existed (the options change no video)
+            data["teach"].pop("clear")
         blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()
 
