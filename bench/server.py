@@ -308,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.database == "postgres":
             postgres = stack.enter_context(ThrowawayPostgres(durable=True))
             env["DATABASE_URL"] = postgres.url
-            database_cpu = lambda: postgres_cpu_seconds(postgres.root / "data")  # noqa: E731
+            database_cpu = lambda: postgres_cpu_seconds(postgres.root / "data")  # noqa: E731 - or None, read per measurement
         with LiveServer(tmp_dir / "server.log", env, workers=args.workers) as server:
             print("                                          |        all run        |          steady           |"
                   "        |  CPU ms/request  |")

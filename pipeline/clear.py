@@ -13,10 +13,12 @@ by :func:`sample_prediction`.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
-from pipeline.nb import FALL, RISE, STAGNATE
+from pipeline.nb import FALL, RISE, STAGNATE, BatchedMultinomialNB
 
 #: Filter decisions, by code.
 DECISIONS: tuple[str, ...] = ("KEEP", "INVERT", "ADD", "DISCARD")
@@ -111,7 +113,7 @@ class CLEARConfig:
         if self.alpha <= 0:
             raise ValueError(f"alpha must be positive, got {self.alpha}")
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
@@ -147,7 +149,8 @@ def encode_features(states: np.ndarray, actions: np.ndarray, grid: int, features
     return dense
 
 
-def episode_label(episode_return, r_max, r_min, episode: int, episodes: int):
+def episode_label(episode_return: npt.ArrayLike, r_max: float | np.ndarray, r_min: float | np.ndarray, episode: int,
+                  episodes: int) -> np.ndarray:
     """The class for the current trajectory's pairs (Section III-A), elementwise.
 
     rise if R_e > R_max; else fall if R_e <= R_max - (e/E)·(R_max - R_min); else stagnate.
@@ -156,16 +159,16 @@ def episode_label(episode_return, r_max, r_min, episode: int, episodes: int):
     episode_return = np.asarray(episode_return, dtype=np.float64)
     with np.errstate(invalid="ignore"):
         threshold = r_max - (episode / episodes) * (r_max - r_min)
-    return np.where(episode_return > r_max, RISE,
-                    np.where(episode_return <= threshold, FALL, STAGNATE))
+    label: np.ndarray = np.where(episode_return > r_max, RISE, np.where(episode_return <= threshold, FALL, STAGNATE))
+    return label
 
 
 #: The sign of the learning curve's slope for each class: fall -1, stagnate 0, rise +1.
 SLOPE_SIGN = np.array([-1.0, 0.0, 1.0])
 
 
-def filtered_feedback(delta: np.ndarray, pred: np.ndarray, confidence: np.ndarray,
-                      add_scale=0.5) -> np.ndarray:
+def filtered_feedback(delta: npt.ArrayLike, pred: np.ndarray, confidence: float | np.ndarray,
+                      add_scale: float | np.ndarray = 0.5) -> np.ndarray:
     """The Δ passed to Policy Shaping, elementwise: KEEP Δ, INVERT -Δ, ADD ±add_scale·p, DISCARD 0.
 
     ``pred``: predicted class index; ``confidence``: its probability probs[pred].
@@ -173,12 +176,13 @@ def filtered_feedback(delta: np.ndarray, pred: np.ndarray, confidence: np.ndarra
     turned to agree), ADD returns sign(pred)·add_scale·probs[pred], stagnate gives 0.
     """
     delta = np.asarray(delta)
-    value = np.where(delta != 0, np.abs(delta), add_scale * confidence)
+    value: np.ndarray = np.where(delta != 0, np.abs(delta), add_scale * confidence)
     value *= SLOPE_SIGN[pred]
     return value
 
 
-def clear_decision(delta, pred, confidence, add_scale=0.5) -> tuple[np.ndarray, np.ndarray]:
+def clear_decision(delta: npt.ArrayLike, pred: npt.ArrayLike, confidence: float | np.ndarray,
+                   add_scale: float | np.ndarray = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """CLEAR's filter (Section III-A), elementwise: the decision and the Δ passed to Policy Shaping.
 
     ``delta``: ``(...,)`` Δ_{s,a} (a sum of signals, or one signal f); ``pred``: pred_s, the
@@ -197,8 +201,8 @@ def clear_decision(delta, pred, confidence, add_scale=0.5) -> tuple[np.ndarray, 
     return decision, filtered_feedback(delta, pred, confidence, add_scale)
 
 
-def clear_filter(delta: np.ndarray, probs: np.ndarray,
-                 add_scale=0.5, pred: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def clear_filter(delta: npt.ArrayLike, probs: npt.ArrayLike,
+                 add_scale: float | np.ndarray = 0.5, pred: npt.ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`clear_decision` from the classifier's probabilities, elementwise.
 
     ``delta``: ``(...,)`` Δ_{s,a}; ``probs``: ``(..., 3)`` predict_proba for the same pairs;
@@ -210,7 +214,7 @@ def clear_filter(delta: np.ndarray, probs: np.ndarray,
     return clear_decision(delta, pred, confidence, add_scale)
 
 
-def log_likelihood_tables(model, grid: int, n_actions: int,
+def log_likelihood_tables(model: BatchedMultinomialNB, grid: int, n_actions: int,
                           features: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split each model's joint log likelihood over CLEAR's features into three tables.
 
@@ -232,10 +236,10 @@ def log_likelihood_tables(model, grid: int, n_actions: int,
         by_x = np.arange(grid)[None, :, None] * log_prob[:, None, :, 0] + prior
         by_y = np.arange(grid)[None, :, None] * log_prob[:, None, :, 1]
         by_action = np.arange(n_actions)[None, :, None] * log_prob[:, None, :, 2]
-    return tuple(np.ascontiguousarray(t) for t in (by_x, by_y, by_action))
+    return np.ascontiguousarray(by_x), np.ascontiguousarray(by_y), np.ascontiguousarray(by_action)
 
 
-def sample_prediction(jll: np.ndarray, u, axis: int = -1) -> tuple[np.ndarray, np.ndarray]:
+def sample_prediction(jll: npt.ArrayLike, u: npt.ArrayLike, axis: int = -1) -> tuple[np.ndarray, np.ndarray]:
     """``(pred_s, probs[pred_s])`` drawn with ``Pr[pred_s = k] = probs[k]`` (``prediction="sample"``).
 
     ``jll``: joint log likelihoods with classes along ``axis``; ``u``: uniforms in [0, 1)

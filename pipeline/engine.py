@@ -231,6 +231,7 @@ class _ClearRows:
             stagnate = jll[STAGNATE] == top
             sign = np.where(fall, -1, np.where(stagnate, 0, 1))
             if self.any_sampled:
+                assert u_pred is not None  # drawn by the caller whenever an agent samples pred_s
                 drawn, confidence = sample_prediction(jll, u_pred, axis=0)
                 sign = np.where(self.sampled, SLOPE_SIGN[drawn].astype(np.int64), sign)
                 added = np.where(self.sampled, self.add_scale * confidence, added)
@@ -401,7 +402,8 @@ def _p_star(given: np.ndarray, agreeing: np.ndarray) -> np.ndarray:
     """Per agent, the share of its feedback (over all runs) that agrees with the true-goal
     oracle; NaN where it got none. ``given``, ``agreeing``: ``(n_agents, runs)``."""
     with np.errstate(invalid="ignore", divide="ignore"):
-        return agreeing.sum(axis=1) / given.sum(axis=1)
+        shares: np.ndarray = agreeing.sum(axis=1) / given.sum(axis=1)
+    return shares
 
 
 def _stream(seed: int, run: int, stream_key: int, *child: int) -> np.random.Generator:
@@ -519,7 +521,7 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
             by_state, by_action, clear_trained = clear.by_state, clear.by_action, clear.trained
             keep_untrained, sampled, arrival = clear.keep_untrained, clear.sampled, clear.arrival
             add_scale = np.broadcast_to(clear.add_scale, n_clear).astype(np.float64)
-            add_by_division = clear.scale_by_division
+            add_by_division = bool(clear.scale_by_division)
             clear_logit_c = np.ascontiguousarray(clear.logit_c, dtype=np.float64)
 
     # Row i of the batch is run first_run + i % runs of its agent.

@@ -64,7 +64,7 @@ EpisodeArrays = namedtuple("EpisodeArrays", [
 
 
 @njit(cache=True, nogil=True)
-def run_episode(episode, draw_offset, k):  # pragma: no cover - compiled
+def run_episode(episode: int, draw_offset: int, k: EpisodeArrays) -> None:  # pragma: no cover - compiled
     """Run episode ``episode`` (from 0) of every row; ``k`` an :class:`EpisodeArrays`
     (see :func:`pipeline.engine.run_batch`).
 
@@ -242,15 +242,18 @@ def run_episode(episode, draw_offset, k):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _clear_jll(state_line, i, a, by_state, by_action, k) -> float:  # pragma: no cover - compiled
+def _clear_jll(state_line: int, i: int, a: int, by_state: np.ndarray, by_action: np.ndarray,
+              k: int) -> float:  # pragma: no cover - compiled
     """Row i's joint log likelihood of class k for its pair (s, a), line i·S + s of ``by_state``
     (pipeline.engine._ClearRows)."""
-    return by_state[k, state_line] + by_action[k, a, i]
+    jll: float = by_state[k, state_line] + by_action[k, a, i]
+    return jll
 
 
 @njit(cache=True, nogil=True)
-def _clear_predict(i, s, line, n_states, n_actions, by_state, by_action, cached_sign,
-                   cached_log_pc0):  # pragma: no cover - compiled
+def _clear_predict(i: int, s: int, line: int, n_states: int, n_actions: int, by_state: np.ndarray,
+                   by_action: np.ndarray, cached_sign: np.ndarray,
+                   cached_log_pc0: np.ndarray) -> None:  # pragma: no cover - compiled
     """pred_s of trained row i for every action in state s, stored for this episode.
 
     ``cached_sign[line·A + a]``: -1, 0 or 1 for pred_s fall, stagnate or rise (ties go to
@@ -278,7 +281,8 @@ def _clear_predict(i, s, line, n_states, n_actions, by_state, by_action, cached_
 
 
 @njit(cache=True, nogil=True)
-def _clear_sample(i, s, a, n_states, by_state, by_action, u, add_scale, logit_c):  # pragma: no cover - compiled
+def _clear_sample(i: int, s: int, a: int, n_states: int, by_state: np.ndarray, by_action: np.ndarray, u: float,
+                  add_scale: float, logit_c: float) -> tuple[int, float]:  # pragma: no cover - compiled
     """``prediction="sample"``: (sign(pred_s), log Pr_c of ADD's value) for row i's pair (s, a).
 
     pred_s is drawn by :func:`pipeline.clear.sample_prediction`'s rule from the uniform
@@ -316,8 +320,8 @@ def _clear_sample(i, s, a, n_states, by_state, by_action, u, add_scale, logit_c)
 
 
 @njit(cache=True, nogil=True)
-def _clear_add_log_pc(i, s, a, n_states, by_state, by_action, sign, add_scale, add_by_division,
-                      logit_c) -> float:  # pragma: no cover - compiled
+def _clear_add_log_pc(i: int, s: int, a: int, n_states: int, by_state: np.ndarray, by_action: np.ndarray, sign: int,
+                      add_scale: float, add_by_division: bool, logit_c: float) -> float:  # pragma: no cover - compiled
     """log Pr_c of CLEAR's value for Δ = 0: ±add_scale·probs[pred] (ADD), or 0 for stagnate."""
     if sign == 0:
         return _log_expit(0.0)
@@ -339,8 +343,10 @@ def _clear_add_log_pc(i, s, a, n_states, by_state, by_action, sign, add_scale, a
 
 
 @njit(cache=True, nogil=True)
-def clear_train(episode, episodes, first_row, returns, r_max, r_min, best_pairs, skip_first, pairs, valid,
-                sample_feature, sample_value, feature_count, class_count):  # pragma: no cover - compiled
+def clear_train(episode: int, episodes: int, first_row: int, returns: np.ndarray, r_max: np.ndarray, r_min: np.ndarray,
+                best_pairs: np.ndarray, skip_first: np.ndarray, pairs: np.ndarray, valid: np.ndarray,
+                sample_feature: np.ndarray, sample_value: np.ndarray, feature_count: np.ndarray,
+                class_count: np.ndarray) -> None:  # pragma: no cover - compiled
     """Label episode ``episode`` (from 1) of CLEAR rows ``first_row`` ... and add its samples.
 
     What pipeline.engine._ClearRows.end_episode does in numpy for one group of rows
@@ -374,7 +380,8 @@ def clear_train(episode, episodes, first_row, returns, r_max, r_min, best_pairs,
 
 
 @njit(cache=True, nogil=True)
-def clear_update_best(returns, r_max, r_min, best_pairs, pairs, valid):  # pragma: no cover - compiled
+def clear_update_best(returns: np.ndarray, r_max: np.ndarray, r_min: np.ndarray, best_pairs: np.ndarray, pairs: np.ndarray,
+                      valid: np.ndarray) -> None:  # pragma: no cover - compiled
     """After training: a new best return replaces R_max and traj_m; R_min follows the minimum."""
     for i in range(best_pairs.shape[0]):
         if returns[i] > r_max[i]:
@@ -387,8 +394,9 @@ def clear_update_best(returns, r_max, r_min, best_pairs, pairs, valid):  # pragm
 
 
 @njit(cache=True, nogil=True)
-def clear_tables(first_row, one_hot, feature_log_prob, class_log_prior, class_count, grid, n_actions,
-                 by_state, by_action, trained):  # pragma: no cover - compiled
+def clear_tables(first_row: int, one_hot: bool, feature_log_prob: np.ndarray, class_log_prior: np.ndarray,
+                 class_count: np.ndarray, grid: int, n_actions: int, by_state: np.ndarray, by_action: np.ndarray,
+                 trained: np.ndarray) -> None:  # pragma: no cover - compiled
     """Rebuild CLEAR rows ``first_row`` ...'s likelihood tables from one group's model.
 
     The same sums, in the same order, as pipeline.clear.log_likelihood_tables followed by

@@ -29,7 +29,7 @@ import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,6 +38,7 @@ from pipeline.study import StudyDefinition
 
 if TYPE_CHECKING:
     from pipeline.nb import BatchedMultinomialNB
+    from pipeline.task import ReachTask
 
 MANIFEST_FORMAT = "clear-study-classifiers/1"
 
@@ -83,21 +84,21 @@ class PretrainConfig:
         if self.off_grid not in OFF_GRID:
             raise ValueError(f"--off-grid must be one of {', '.join(OFF_GRID)}, got {self.off_grid!r}")
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["ps_C"] = list(self.ps_C)
         return d
 
 
-def study_task(study: StudyDefinition, end_at_goal: bool = False, off_grid: str = "stay"):
+def study_task(study: StudyDefinition, end_at_goal: bool = False, off_grid: str = "stay") -> ReachTask:
     """The study's pretraining task: its grid, start, goal, distractor and episode length."""
     from pipeline.task import ReachTask
 
     return ReachTask(
         grid=study.grid_size,
-        goal=tuple(study.goal),
-        distractor=tuple(study.distractor),
-        start=tuple(study.start),
+        goal=(study.goal[0], study.goal[1]),
+        distractor=(study.distractor[0], study.distractor[1]),
+        start=(study.start[0], study.start[1]),
         steps=study.steps_per_episode,
         end_at_goal=end_at_goal,
         off_grid=off_grid,
@@ -148,7 +149,7 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def classifier_arrays(classifiers) -> dict[str, np.ndarray]:
+def classifier_arrays(classifiers: BatchedMultinomialNB) -> dict[str, np.ndarray]:
     """The arrays saved in classifiers.npz (shapes in the module docstring)."""
     R = classifiers.class_count_.shape[0]
     return {
@@ -172,7 +173,7 @@ def fig6_png(curves: dict[str, np.ndarray], study: StudyDefinition) -> bytes:
     return learning_curves_png(legend, title)
 
 
-def write_pretrained(result: Pretrained, study: StudyDefinition, out: str | Path, versions: dict | None = None) -> dict:
+def write_pretrained(result: Pretrained, study: StudyDefinition, out: str | Path, versions: dict[str, str] | None = None) -> dict[str, Any]:
     """Write classifiers.npz, curves.npz, fig6.png and (last) manifest.json; return the manifest."""
     from pipeline.outputs import check_writable, json_bytes, load_curves, npz_bytes, package_versions, write_atomic
     from pipeline.nb import CLEAR_CLASSES
@@ -229,7 +230,7 @@ class LoadedClassifiers:
 
     classifiers: BatchedMultinomialNB
     """``.to_sklearn(r)`` gives sklearn's MultinomialNB"""
-    manifest: dict
+    manifest: dict[str, Any]
     study: StudyDefinition
     """the study the classifiers were pretrained on (its ground truth is used by replay)"""
     grid: int

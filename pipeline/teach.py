@@ -28,8 +28,9 @@ stored answers to a new learner with the same plan and seed rebuilds it exactly.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -38,7 +39,7 @@ from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
 from pipeline.engine import AgentSpec
 from pipeline.learners import BatchedPairClassifier, make_learner
 from pipeline.nb import BatchedMultinomialNB
-from pipeline.task import ReachTask
+from pipeline.task import Cell, ReachTask
 
 #: Answer text -> the feedback Δ it adds.
 DELTA_OF_ANSWER: dict[str, int] = {"good": 1, "bad": -1, "none": 0}
@@ -117,18 +118,18 @@ class TeachPlan:
         """1-based count of taught episodes up to and including ``episode``."""
         return (episode - 1) // (self.unsupervised_between + 1) + 1
 
-    def options(self) -> dict:
+    def options(self) -> dict[str, Any]:
         """The learner's options, for the outputs that ran it: its kind, its trust C, CLEAR's
         named options (:data:`pipeline.clear.CLEAR_OPTIONS`, learner "clear" only) and the
         task's ``off_grid``."""
         agent = self.agent
-        out: dict = {"learner": agent.kind, "C": agent.trust}
+        out: dict[str, Any] = {"learner": agent.kind, "C": agent.trust}
         if agent.kind == "clear":
             out.update({name: getattr(agent.clear, name) for name in CLEAR_OPTIONS})
         out["off_grid"] = self.task.off_grid
         return out
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """The plan as JSON-ready data (:func:`plan_from_dict` reads it back)."""
         t = self.task
         return {
@@ -144,7 +145,7 @@ class TeachPlan:
         }
 
 
-def plan_from_dict(data: dict) -> TeachPlan:
+def plan_from_dict(data: dict[str, Any]) -> TeachPlan:
     """The inverse of :meth:`TeachPlan.to_dict`; ValueError on a malformed plan."""
     try:
         t, a = data["task"], data["agent"]
@@ -160,9 +161,9 @@ def plan_from_dict(data: dict) -> TeachPlan:
         raise ValueError(f"malformed teaching plan: missing or bad {e}") from None
 
 
-def plan_for(settings: TeachSettings, grid: int, start, goal, distractor, steps: int) -> TeachPlan:
+def plan_for(settings: TeachSettings, grid: int, start: Cell, goal: Cell, distractor: Cell, steps: int) -> TeachPlan:
     """The plan of a study's ``[teach]`` table on its task (the paper's α, γ, τ and annealing)."""
-    task = ReachTask(grid=grid, start=tuple(start), goal=tuple(goal), distractor=tuple(distractor),
+    task = ReachTask(grid=grid, start=(start[0], start[1]), goal=(goal[0], goal[1]), distractor=(distractor[0], distractor[1]),
                      steps=settings.steps_per_episode or steps)
     if settings.learner == "clear":
         agent = AgentSpec(kind="clear", clear=CLEARConfig(C=settings.C, **settings.clear.model_dump()))
@@ -242,7 +243,8 @@ class TeachLearner:
 
     @property
     def Q_(self) -> np.ndarray:
-        return self.learner.Q_  # type: ignore[attr-defined]
+        q: np.ndarray = self.learner.Q_  # type: ignore[attr-defined]  # every registered learner is a Q-learner underneath
+        return q
 
     @property
     def delta_(self) -> np.ndarray | None:
@@ -251,7 +253,8 @@ class TeachLearner:
 
     @property
     def tau_(self) -> float:
-        return self.learner.tau_  # type: ignore[attr-defined]
+        tau: float = self.learner.tau_  # type: ignore[attr-defined]  # as Q_
+        return tau
 
     @property
     def model_(self) -> BatchedMultinomialNB | None:
@@ -338,7 +341,8 @@ class TeachLearner:
         return finished
 
 
-def replay_answers(plan: TeachPlan, seed: int, deltas, initial_counts=None) -> tuple[TeachLearner, list[AnswerOutcome]]:
+def replay_answers(plan: TeachPlan, seed: int, deltas: Iterable[int],
+                   initial_counts: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[TeachLearner, list[AnswerOutcome]]:
     """A new learner fed ``deltas`` (the stored answers, in order): the learner and every outcome."""
     learner = TeachLearner(plan, seed, initial_counts)
     return learner, [learner.answer(int(d)) for d in deltas]

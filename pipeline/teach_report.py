@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -61,23 +62,23 @@ class TaughtSession:
     participant: str
     platform: str
     status: str
-    plan: dict
+    plan: dict[str, Any]
     seed: int
-    answers: list[dict] = field(default_factory=list)
+    answers: list[dict[str, Any]] = field(default_factory=list)
     """In answer order: {episode, step, state_x, state_y, action, answer, decision, value}."""
-    episodes: list[dict] = field(default_factory=list)
+    episodes: list[dict[str, Any]] = field(default_factory=list)
     """{episode, taught, return} of every finished episode, in order."""
 
 
-def answer_is_correct(truth: np.ndarray, plan: TeachPlan, answer: dict) -> bool | None:
+def answer_is_correct(truth: np.ndarray, plan: TeachPlan, answer: dict[str, Any]) -> bool | None:
     """Whether a good/bad answer agrees with ``truth`` (``(S, A)`` ±1, the true-goal oracle); None for "none"."""
     if answer["answer"] == "none":
         return None
     s = plan.task.state_index((answer["state_x"], answer["state_y"]))
-    return bool(truth[s, answer["action"]] == 1) == (answer["answer"] == "good")
+    return bool(truth[s, answer["action"]] == 1) == bool(answer["answer"] == "good")
 
 
-def feedback_quality(session: TaughtSession) -> dict:
+def feedback_quality(session: TaughtSession) -> dict[str, Any]:
     """Counts and shares of correct answers before and after CLEAR, and CLEAR's decision counts."""
     plan = plan_from_dict(session.plan)
     truth = true_feedback(plan.task)
@@ -94,7 +95,9 @@ def feedback_quality(session: TaughtSession) -> dict:
         if a["decision"] in ("keep", "invert"):
             judged_after += 1
             correct_after += correct if a["decision"] == "keep" else not correct
-    share = lambda k, n: k / n if n else None  # noqa: E731 - JSON null when undefined
+    def share(k: int, n: int) -> float | None:
+        return k / n if n else None  # JSON null when undefined
+
     return {"answers": len(session.answers), "good_or_bad": given, "correct_before": correct_before,
             "share_correct_before": share(correct_before, given), "kept_or_inverted": judged_after,
             "correct_after": correct_after, "share_correct_after": share(correct_after, judged_after),
@@ -144,9 +147,9 @@ def learning_curves(sessions: Sequence[TaughtSession]) -> np.ndarray:
     return returns
 
 
-def pooled_curve(returns: np.ndarray) -> dict:
+def pooled_curve(returns: np.ndarray) -> dict[str, Any]:
     """Per episode: participants that reached it, mean return and the 95 % Student-t band over them."""
-    out = {"episode": [], "n": [], "mean": [], "low": [], "high": []}
+    out: dict[str, list[float]] = {"episode": [], "n": [], "mean": [], "low": [], "high": []}
     for e in range(returns.shape[1]):
         reached = returns[~np.isnan(returns[:, e]), e]
         mean, low, high = mean_curve_band(reached[:, None])
@@ -155,7 +158,7 @@ def pooled_curve(returns: np.ndarray) -> dict:
     return out
 
 
-def teach_report(sessions: Sequence[TaughtSession], runs: int, seed: int) -> tuple[dict, dict[str, np.ndarray]]:
+def teach_report(sessions: Sequence[TaughtSession], runs: int, seed: int) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The report (JSON-ready) and the counterfactual curves ``name -> (P·runs, E)`` (for the plot).
 
     Only sessions with at least one finished episode are analysed; the counterfactual uses
@@ -206,18 +209,18 @@ def teach_report(sessions: Sequence[TaughtSession], runs: int, seed: int) -> tup
     return report, curves
 
 
-def _fmt(value) -> str:
+def _fmt(value: float | None) -> str:
     return "–" if value is None else f"{value:.3f}"
 
 
-def report_markdown(report: dict) -> str:
+def report_markdown(report: dict[str, Any]) -> str:
     """The report as Markdown (tables of the JSON's figures): templates/teach_report.md.j2 fed ``report``."""
     from pipeline.markdown import render_markdown
 
     return render_markdown("teach_report.md.j2", {**report, "fmt": _fmt})
 
 
-def participant_curves_png(report: dict) -> bytes:
+def participant_curves_png(report: dict[str, Any]) -> bytes:
     """Each participant's return per episode (taught episodes marked) and the pooled mean with its band."""
     import io
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 HELP = "Re-run each teach-mode session from its stored answers and check decisions and returns exactly."
 
@@ -28,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from app.services.teach import replay_session, stored_sessions
     from pipeline.teach import plan_from_dict
 
-    results = []
+    results: list[dict[str, Any]] = []
     with existing_database(args.db, "the teach sessions") as db:
         for participant, session, feedback, episodes in stored_sessions(db):
             differences = replay_session(session, feedback, episodes)

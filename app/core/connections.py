@@ -63,7 +63,7 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
     #: set on first use in each process (see ConnectionLimits.from_settings); tests may replace it
     limits: ConnectionLimits | None = None
 
-    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]  # a TCP server hands a Transport
         super().connection_made(transport)
         limits = type(self).limits
         if limits is None:

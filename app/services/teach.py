@@ -380,8 +380,8 @@ def returns_sparkline(returns: list[float], taught: list[bool], width: int = 180
     if not returns:
         return ""
     low, high = min(0.0, *returns), max(1.0, *returns)
-    x = lambda i: 2 + i * (width - 4) / max(1, len(returns) - 1)  # noqa: E731
-    y = lambda v: height - 2 - (v - low) / (high - low) * (height - 4)  # noqa: E731
+    x = lambda i: 2 + i * (width - 4) / max(1, len(returns) - 1)  # noqa: E731 - the two scales read as formulas
+    y = lambda v: height - 2 - (v - low) / (high - low) * (height - 4)  # noqa: E731 - as x
     points = " ".join(f"{x(i):.1f},{y(v):.1f}" for i, v in enumerate(returns))
     dots = "".join(f'<circle cx="{x(i):.1f}" cy="{y(v):.1f}" r="2" fill="#1a5fd0"/>'
                    for i, (v, t) in enumerate(zip(returns, taught)) if t)

@@ -26,7 +26,7 @@ def make_learner(task: ReachTask, agent: AgentSpec, episodes: int, seed: int, ru
     cls = LEARNERS[agent.kind]
     if classifier is None:
         return cls(task, agent, episodes, seed, run)
-    return cls(task, agent, episodes, seed, run, classifier=classifier)  # type: ignore[call-arg]
+    return cls(task, agent, episodes, seed, run, classifier=classifier)  # type: ignore[call-arg]  # the learners that take one
 
 
 __all__ = ["CLEAR", "LEARNERS", "BatchedPairClassifier", "Learner", "PairClassifier", "PolicyShaping", "QLearning",

@@ -38,7 +38,7 @@ def choose(page, index: int) -> None:
     page.locator("#comprehension-button").click()
 
 
-def test_practice_comprehension_failed_once_catch_trials_and_completion(server, browser, axe_source):  # noqa: F811
+def test_practice_comprehension_failed_once_catch_trials_and_completion(server, browser, axe_source):  # noqa: F811 - the imported fixture
     base, db_path = server
     study = load_study()
     check = study.checks.comprehension

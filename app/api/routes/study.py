@@ -25,7 +25,7 @@ def _entry_query(**query: str | None) -> dict[str, str | None]:
 
 # FastAPI reads the parameters from the signature: one optional query parameter per name the
 # platforms' records give, so they are validated and documented like hand-written ones
-_entry_query.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+_entry_query.__signature__ = inspect.Signature(  # type: ignore[attr-defined]  # set at run time, as inspect reads it
     [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Param) for name in ENTRY_PARAMS])
 EntryQuery = Annotated[dict, Depends(_entry_query)]
 
