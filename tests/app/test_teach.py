@@ -155,7 +155,12 @@ def test_teach_replay_reproduces_every_session_exactly(make_teach_app, settings,
     assert main(["teach-replay", "--db", settings.database_url, "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "3 teach sessions replayed, 3 exact, 0 differ" in printed
-    assert [s["answers"] for s in json.loads(out.read_text())["sessions"]] == [15, 25, 35]
+    written = json.loads(out.read_text())["sessions"]
+    assert [s["answers"] for s in written] == [15, 25, 35]
+    # the options each session ran with: the study's learner, C and CLEAR's options
+    assert written[0]["options"] == {"learner": "clear", "C": 0.8, "features": "onehot", "before_training": "discard",
+                                     "initial_r": "observed", "first_episode_label": "rule", "prior": "fitted",
+                                     "prediction": "argmax", "filter_at": "request", "off_grid": "stay"}
     # a tampered row is found
     row = db.execute(select(TeachEpisode).where(TeachEpisode.participant_id == 2, TeachEpisode.episode == 2)).scalar_one()
     row.episode_return += 0.1
@@ -253,6 +258,11 @@ def test_the_dashboard_shows_live_curves_and_the_latest_report(teach_client, set
     out = settings.DATA_DIR / "teach-report" / "20261215T000000Z"
     assert main(["teach-report", "--db", settings.database_url, "--out", str(out), "--runs", "2",
                  "--include-debug"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert {p["options"]["prior"] for p in report["participants"]} == {"fitted"}
+    assert report["participants"][0]["options"]["learner"] == "clear"
+    assert report["counterfactual"]["options"]["clear"]["filter_at"] == "request"
+    assert report["counterfactual"]["options"]["ps-0.25"] == {"learner": "ps", "C": 0.25, "off_grid": "stay"}
     page = teach_client.get("/admin", headers=admin_headers())
     assert "Latest teach report (20261215T000000Z)" in page.text and "| clear |" not in page.text
     assert "counterfactual learner" in page.text

@@ -115,3 +115,16 @@ def test_report_markdown_is_the_template_fed_the_report_byte_for_byte():
     golden = Path(__file__).parent / "golden"
     assert report_markdown(template_report(2, ["one", "two"])) == (golden / "teach_report.md").read_text()
     assert report_markdown(template_report(0, [])) == (golden / "teach_report_empty.md").read_text()
+
+
+def test_the_report_names_each_sessions_options_and_the_counterfactual_runs_under_them():
+    from pipeline.clear import CLEARConfig
+
+    plan = TeachPlan(TASK, AgentSpec("clear", clear=CLEARConfig(prior="uniform", filter_at="arrival")), 2, 1)
+    episodes = [{"episode": e, "taught": e % 2 == 1, "return": float(e)} for e in range(1, 4)]
+    s = TaughtSession("p", "synthetic", "completed", plan.to_dict(), 1, [answer(0, 2, SE, "good", "keep")], episodes)
+    report, _ = teach_report([s], 1, 0)
+    assert report["participants"][0]["options"] == plan.options()
+    assert report["participants"][0]["options"]["prior"] == "uniform"
+    clear = report["counterfactual"]["options"]["clear"]
+    assert (clear["prior"], clear["filter_at"], clear["C"]) == ("uniform", "arrival", 0.8)
