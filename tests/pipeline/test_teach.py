@@ -210,3 +210,11 @@ def test_the_teach_tables_options_are_clears():
     fields = TeachCLEAROptions.model_fields
     assert {name: get_args(f.annotation) for name, f in fields.items()} == CLEAR_OPTIONS
     assert {name: f.default for name, f in fields.items()} == {name: v[0] for name, v in CLEAR_OPTIONS.items()}
+
+
+def test_participants_may_teach_every_registered_learner():
+    from typing import get_args
+
+    from pipeline.learners import LEARNERS
+
+    assert get_args(TeachSettings.model_fields["learner"].annotation) == tuple(LEARNERS)
