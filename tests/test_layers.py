@@ -64,6 +64,14 @@ def test_the_helpers_read_imports_and_units(tmp_path):
         "app.services", "app.cli", "app", "pipeline"]
 
 
+def test_every_unit_of_app_has_its_place():
+    # a new subpackage or top-level module of app/ must be placed in the layers or on the
+    # client side, or the layer rules would not check it
+    units = {unit_of(module_of(p)) for p in python_files("app")} - {"app"}
+    assert units - set(APP_LAYERS) - set(CLIENT_MODULES) == set()
+    assert set(APP_LAYERS) | set(CLIENT_MODULES) <= units  # and none of them is stale
+
+
 def test_pipeline_never_imports_app():
     offenders = [f"{p.relative_to(ROOT)}: {m}" for p in python_files("pipeline") for m in imported_modules(p)
                  if is_app(m)]
