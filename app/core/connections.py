@@ -19,7 +19,17 @@ descriptor) for ever, and 1,100 of them exhausted the process's descriptors (#11
   the bytes arrive, before the parser sees them) get 431 and a closed connection. httptools
   has no cap of its own, and its cost grows faster than the size (#21: 32 MiB of one
   header took 0.31 s of CPU, 64 MiB 5.5 s, with every participant waiting); the parser
-  now never sees more than the bound.
+  now never sees more than the bound;
+- a small receive buffer while the headers arrive: the accepted socket's ``SO_RCVBUF`` is
+  ``MAX_HEADER_BYTES`` (Linux doubles it for its bookkeeping) until the request's headers have
+  ended, then what the kernel gave the socket at accept; set again for a keep-alive
+  connection's next request. A client streaming an endless header gets little more than the
+  bound into the server's kernel before the parser has seen the bound; what does not fit is
+  dropped by the kernel and must be sent again, after the sender's retransmission timeout
+  (#21, on loopback: one streaming client made ~500 connections/s and cost the server ~22 % of
+  a core; now ~25/s and ~1 %). A legitimate request fits: its headers are at most the bound,
+  and a body that arrives with them (at most ``MAX_BODY_BYTES``, 16 KiB by default) fits in
+  the doubled buffer; the rest of a larger body arrives after the headers, at the full buffer.
 
 Every response written here (400 for a request httptools cannot parse, 408, 431) carries
 the same security headers as the app's (app.core.http.security_headers).
@@ -32,7 +42,9 @@ from __future__ import annotations
 
 import asyncio
 import json
+import socket
 from collections import Counter
+from contextlib import suppress
 from functools import cache
 
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
@@ -108,6 +120,9 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
         if limits.open > limits.max_connections or limits.by_client[self._counted_as] > limits.max_per_client:
             transport.abort()  # refused before any work: the client sees a reset and may retry
             return
+        self._socket = transport.get_extra_info("socket")
+        self._accepted_rcvbuf = self._socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) if self._socket else 0
+        self._set_rcvbuf(limits.max_header_bytes)
         self._arm("headers", limits.header_timeout_s)
 
     def connection_lost(self, exc: Exception | None) -> None:
@@ -145,14 +160,22 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
 
     def on_headers_complete(self) -> None:
         self._header_bytes = None
+        self._set_rcvbuf(self._accepted_rcvbuf // 2)  # getsockopt reports the doubled size
         self._disarm()
         super().on_headers_complete()
         self._arm("body", self._limits.body_timeout_s)
 
     def on_message_complete(self) -> None:
         self._header_bytes = 0  # a keep-alive connection's next request starts its own count
+        self._set_rcvbuf(self._limits.max_header_bytes)
         self._disarm()
         super().on_message_complete()
+
+    def _set_rcvbuf(self, size: int) -> None:
+        """The socket's receive buffer (``size`` bytes asked; the kernel doubles it), if it still has one."""
+        if self._socket is not None and size > 0:
+            with suppress(OSError):  # a client that reset the connection first: nothing left to bound
+                self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
 
     def _arm(self, what: str, seconds: float) -> None:
         self._disarm()
