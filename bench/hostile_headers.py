@@ -4,36 +4,57 @@ One server process (`clear-study serve`, SQLite in a temp DATA_DIR, placeholder 
 on loopback. The participants are bench/server.py's (``measure_crowd``: app/crowd_client.py
 in their own processes, pacing their labels to offer ``--offered`` labels/s together).
 Alongside them, ``--hostile`` connections (threads of this process) each send a request
-line and then one header without end, in 64 KiB pieces as fast as the server takes them;
-when the server answers 431 or closes, the hostile client connects again and starts over.
-Before the request size bound (#21) one such connection sending 60 MiB raised a polling
-participant's worst latency to 2.4 s, and four raised the label p99 from 7 to 203 ms.
+line and then one header without end, in 64 KiB pieces as fast as the server takes them
+(or paced to ``--hostile-mbit``); when the server answers 431 or closes, the hostile client
+connects again at once and starts over. Before the request size bound (#21) one such
+connection sending 60 MiB raised a polling participant's worst latency to 2.4 s, and four
+raised the label p99 from 7 to 203 ms.
 
-Printed per run (no hostile connection, then each ``--hostile`` count): the participants'
-label PUT p50/p99 over the whole run and the steady part (bench/server.py's definitions),
-and what the hostile clients managed: connections made, MiB sent, the most bytes one
-connection got in before it was answered or closed.
+The attacker runs on the same cores as the server and the participants, so its own CPU is
+part of what the participants feel. Printed per run, to tell the two apart:
+
+- the participants' label PUT p50/p99 over the whole run and the steady part (bench/server.py's
+  definitions);
+- the server's CPU per label (ms: all of the server process's CPU in the run, the hostile
+  connections' share included, over the labels) and its event loop's longest stall (ms: the
+  server's loop-lag probe, app/core/stalls.py, which reports a 2 ms sleep woken more than
+  5 ms late; "<5" when it never was);
+- what the hostile clients did: connections per second, their own CPU (cores: the threads'
+  user + system time over the run; on loopback the kernel's work of sending is partly theirs),
+  and MiB/s their kernel accepted from them (most of it queued in their own send buffers and
+  thrown away by the reset, not read by the server).
+
+``--control`` adds, after each hostile run, a run without hostile connections but with a
+busy loop using the same CPU as that run's attacker: what the participants feel from the
+attacker's CPU alone, without any connection to the server.
 
     .venv/bin/python -m bench.hostile_headers                     # 0, 1 and 4 hostile connections
-    .venv/bin/python -m bench.hostile_headers --hostile 1 --rounds 1
+    .venv/bin/python -m bench.hostile_headers --hostile 1 1 1 --control
+    .venv/bin/python -m bench.hostile_headers --hostile 1 --hostile-mbit 1000   # one 1 Gbit/s link
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import multiprocessing
 import os
 import secrets
 import socket
 import tempfile
 import threading
+import time
 from pathlib import Path
 
+from app.core.stalls import STALL_TRACE_ENV
 from app.live_server import ONE_ADDRESS_CROWD, LiveServer
 from bench.server import measure_crowd, prepare
 
 #: a label slower than this (ms) misses the target
 TARGET_P99_MS = 50.0
 PIECE = b"a" * 65536
+#: the control's busy loop spins for its share of each slice this long (s)
+BURN_SLICE_S = 0.01
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -43,25 +64,36 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--rounds", type=int, default=2, help="sessions per participant slot (default 2)")
     parser.add_argument("--hostile", type=int, nargs="+", default=[1, 4],
                         help="hostile connections of each run after the baseline (default 1 4)")
+    parser.add_argument("--hostile-mbit", type=float, default=0.0,
+                        help="pace each hostile client to this many Mbit/s (default 0: as fast as loopback takes it)")
+    parser.add_argument("--control", action="store_true",
+                        help="after each hostile run, a run with a busy loop of the attacker's CPU instead")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.concurrency < 1 or args.rounds < 1 or args.offered <= 0 or min(args.hostile) < 1:
-        parser.error("--concurrency, --rounds, --offered and --hostile must be positive")
+    if args.concurrency < 1 or args.rounds < 1 or args.offered <= 0 or min(args.hostile) < 1 or args.hostile_mbit < 0:
+        parser.error("--concurrency, --rounds, --offered and --hostile must be positive, --hostile-mbit not negative")
     return args
 
 
 class HostileClient(threading.Thread):
-    """One connection at a time that streams an endless header; reconnects when the server ends it."""
+    """One connection at a time that streams an endless header; reconnects when the server ends it.
 
-    def __init__(self, port: int, stop: threading.Event) -> None:
+    ``bytes_per_s``: the client's link (0: unpaced). ``cpu_s``: the thread's CPU time once it has stopped.
+    """
+
+    def __init__(self, port: int, stop: threading.Event, bytes_per_s: float = 0.0) -> None:
         super().__init__(daemon=True)
         self.port = port
         self.stop = stop
+        self.bytes_per_s = bytes_per_s
         self.connections = 0
         self.bytes_sent = 0
         self.most_per_connection = 0
+        self.cpu_s = 0.0
 
     def run(self) -> None:
+        cpu_started = time.thread_time()
+        link_free_at = time.perf_counter()  # when the paced link has sent everything so far
         while not self.stop.is_set():
             try:
                 s = socket.create_connection(("127.0.0.1", self.port), timeout=5)
@@ -72,6 +104,9 @@ class HostileClient(threading.Thread):
             try:
                 s.sendall(b"GET /api/study HTTP/1.1\r\nHost: x\r\nX-Hostile: ")
                 while not self.stop.is_set():
+                    if self.bytes_per_s:
+                        link_free_at = max(link_free_at, time.perf_counter() - 0.01) + len(PIECE) / self.bytes_per_s
+                        time.sleep(max(0.0, link_free_at - time.perf_counter()))
                     s.sendall(PIECE)
                     sent += len(PIECE)
             except OSError:  # answered 431 and closed, or reset: start over
@@ -80,45 +115,95 @@ class HostileClient(threading.Thread):
                 s.close()
                 self.bytes_sent += sent
                 self.most_per_connection = max(self.most_per_connection, sent)
+        self.cpu_s = time.thread_time() - cpu_started
 
 
-def run_with_hostile(server: LiveServer, args: argparse.Namespace, hostile: int, seed: int) -> tuple[dict, list]:
+def burn(share: float, stop_at: float) -> None:
+    """Spin for ``share`` of every BURN_SLICE_S until the wall clock passes ``stop_at`` (one process)."""
+    while time.time() < stop_at:
+        slice_end = time.perf_counter() + BURN_SLICE_S
+        busy_until = time.perf_counter() + share * BURN_SLICE_S
+        while time.perf_counter() < busy_until:
+            pass
+        time.sleep(max(0.0, slice_end - time.perf_counter()))
+
+
+def loop_max_stall_ms(trace_path: Path, start: float, end: float) -> float:
+    """The longest event-loop lag (ms) the server's probe recorded between wall clocks ``start`` and ``end``; 0 if none."""
+    if not trace_path.exists():
+        return 0.0
+    lags = [e["ms"] for line in trace_path.read_text().splitlines() if line.strip()
+            for e in [json.loads(line)] if e["kind"] == "loop_lag" and start <= e["at"] <= end]
+    return max(lags, default=0.0)
+
+
+def run_once(server: LiveServer, args: argparse.Namespace, hostile: int, seed: int, trace_path: Path,
+             burn_cores: float = 0.0) -> dict:
+    """One measurement: the participants beside ``hostile`` hostile clients, or beside a busy loop of ``burn_cores``."""
     stop = threading.Event()
-    clients = [HostileClient(server.port, stop) for _ in range(hostile)]
-    for c in clients:
-        c.start()
+    clients = [HostileClient(server.port, stop, args.hostile_mbit * 1e6 / 8) for _ in range(hostile)]
+    burners = []
+    if burn_cores > 0:
+        n = int(burn_cores) + 1
+        stop_at = time.time() + 3600.0  # ended by terminate() below
+        burners = [multiprocessing.Process(target=burn, args=(burn_cores / n, stop_at), daemon=True) for _ in range(n)]
+    started = time.time()
+    for worker in [*clients, *burners]:
+        worker.start()
     try:
-        figures = measure_crowd(server, args.concurrency, args.rounds, seed, 2, args.concurrency / args.offered)
+        f = measure_crowd(server, args.concurrency, args.rounds, seed, 2, args.concurrency / args.offered)
     finally:
         stop.set()
         for c in clients:
             c.join(timeout=10)
-    return figures, clients
+        for b in burners:
+            b.terminate()
+            b.join(timeout=10)
+    seconds = time.time() - started
+    server_cpu_s = f["server_cpu_ms"] * f["requests"] / 1000.0
+    return {**f, "hostile": hostile, "burn_cores": burn_cores,
+            "server_cpu_per_label_ms": 1000.0 * server_cpu_s / max(f["labels"], 1),
+            "loop_max_stall_ms": loop_max_stall_ms(trace_path, started, started + seconds),
+            "connections_per_s": sum(c.connections for c in clients) / seconds,
+            "attacker_cores": sum(c.cpu_s for c in clients) / seconds,
+            "attacker_mib_per_s": sum(c.bytes_sent for c in clients) / 2**20 / seconds}
+
+
+def print_row(r: dict) -> None:
+    who = f"{r['hostile']:>7}" if not r["burn_cores"] else f"burn {r['burn_cores']:.2f}"
+    stall = f"{r['loop_max_stall_ms']:>6.1f}" if r["loop_max_stall_ms"] else "    <5"
+    print(f"{who:>9} | {r['labels']:>6} {r['errors']:>6} | {r['p50_ms']:>7.1f} {r['p99_ms']:>6.1f} | "
+          f"{r['steady_p50_ms']:>6.1f} {r['steady_p99_ms']:>6.1f} {r['steady_max_ms']:>6.1f} | "
+          f"{r['server_cpu_per_label_ms']:>9.2f} {stall} | {r['connections_per_s']:>7.0f} {r['attacker_cores']:>5.2f} "
+          f"{r['attacker_mib_per_s']:>6.0f} | {r['load_average']:>5.1f}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    pace = f"{args.hostile_mbit:g} Mbit/s each" if args.hostile_mbit else "unpaced"
     print(f"# bench/hostile_headers.py  {args.concurrency} paced participants offering {args.offered:.0f} labels/s, "
-          f"rounds {args.rounds}; target label p99 <= {TARGET_P99_MS:.0f} ms; load average at start "
-          f"{os.getloadavg()[0]:.1f}")
+          f"rounds {args.rounds}; hostile clients {pace}; target label p99 <= {TARGET_P99_MS:.0f} ms; "
+          f"load average at start {os.getloadavg()[0]:.1f}")
     with tempfile.TemporaryDirectory(prefix="clear-study-bench-") as tmp:
         tmp_dir = Path(tmp)
         prepare(tmp_dir / "data")
+        trace_path = tmp_dir / "stalls.jsonl"
         env = {"DATA_DIR": str(tmp_dir / "data"), "ADMIN_TOKEN": secrets.token_urlsafe(24),
-               "ENVIRONMENT": "development", **ONE_ADDRESS_CROWD}
+               "ENVIRONMENT": "development", STALL_TRACE_ENV: str(trace_path), **ONE_ADDRESS_CROWD}
         for name in ("DATABASE_URL", "MEDIA_DIR", "STUDY_FILE"):
             env[name] = ""
         with LiveServer(tmp_dir / "server.log", env) as server:
-            print("hostile | labels errors | all p50  p99 ms | steady p50  p99 ms   max | connections   MiB sent "
-                  "most bytes/conn | load avg")
-            for i, hostile in enumerate([0, *args.hostile]):
-                f, clients = run_with_hostile(server, args, hostile, args.seed + i)
-                connections = sum(c.connections for c in clients)
-                mib = sum(c.bytes_sent for c in clients) / 2**20
-                most = max((c.most_per_connection for c in clients), default=0)
-                print(f"{hostile:>7} | {f['labels']:>6} {f['errors']:>6} | {f['p50_ms']:>7.1f} {f['p99_ms']:>4.1f}    | "
-                      f"{f['steady_p50_ms']:>10.1f} {f['steady_p99_ms']:>4.1f} {f['steady_max_ms']:>6.1f} | "
-                      f"{connections:>11} {mib:>10.1f} {most:>15} | {f['load_average']:>8.1f}", flush=True)
+            print("          |    labels     |   all run ms   |  steady ms          |   server        |  "
+                  "hostile clients      |")
+            print("  hostile | labels errors |     p50    p99 |    p50    p99    max | ms/label stall | "
+                  "conn/s cores  MiB/s |  load")
+            # each run's participants are new ones (measure_crowd's worker IDs include the seed)
+            seeds = iter(range(args.seed, args.seed + 10**6, 10))
+            for hostile in [0, *args.hostile]:
+                r = run_once(server, args, hostile, next(seeds), trace_path)
+                print_row(r)
+                if args.control and hostile:
+                    print_row(run_once(server, args, 0, next(seeds), trace_path, burn_cores=r["attacker_cores"]))
     return 0
 
 
