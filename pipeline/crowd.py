@@ -28,6 +28,13 @@ The crowd never answers "not sure". Response times are log-normal (median
 :data:`RESPONSE_MEDIAN_MS`), clipped to ``[RESPONSE_MIN_MS, RESPONSE_MAX_MS]``.
 Everything is drawn up front from one seeded generator, so the same seed gives
 the same crowd whatever order or concurrency it is sent in.
+
+Teacher models. With a teacher model of :mod:`pipeline.teacher` instead
+(:func:`draw_teacher_crowd`, ``simulate-crowd --teacher NAME``), each participant answers
+each labelled action as that model does on the study's task (:func:`teacher_task`):
+the model's tables and :func:`pipeline.teacher.teacher_answer`, one uniform per answer,
+and "not sure" where the model is silent. A participant is asked about every action, so
+the model speaks wherever it speaks at all (feedback rate 1).
 """
 
 from __future__ import annotations
@@ -38,6 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.study import StudyDefinition
+from pipeline.task import Cell, ReachTask
+from pipeline.teacher import TeacherModel, TeacherTables, teacher_answer
 
 RESPONSE_MEDIAN_MS = 1800.0
 RESPONSE_LOG_SIGMA = 0.5
@@ -128,6 +137,64 @@ def draw_crowd(study: StudyDefinition, n_participants: int, accuracy: float, see
     flips = rng.random((n_participants, len(actions))) < model.flip_probability
     base = np.where(follows_told[:, None], told[None, :], oracle[None, :])
     good = base ^ flips
-    log_ms = rng.normal(math.log(RESPONSE_MEDIAN_MS), RESPONSE_LOG_SIGMA, size=good.shape)
-    response_ms = np.clip(np.rint(np.exp(log_ms)), RESPONSE_MIN_MS, RESPONSE_MAX_MS).astype(np.int64)
-    return CrowdLabels(model, good, response_ms, follows_told, oracle)
+    return CrowdLabels(model, good, response_times(rng, good.shape), follows_told, oracle)
+
+
+def teacher_task(study: StudyDefinition) -> ReachTask:
+    """The study's task as its teacher models see it: the study's grid, start, goal and episode
+    length, with the model's "distractor" (the goal the paper's teacher believes in) the object
+    participants are told is the goal."""
+    told: Cell = study.objects_cell(study.told_goal)
+    return ReachTask(grid=study.grid_size, goal=(study.goal[0], study.goal[1]), distractor=(told[0], told[1]),
+                     start=(study.start[0], study.start[1]), steps=study.steps_per_episode)
+
+
+def response_times(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """int64 ``shape``: log-normal response times (ms) of the module docstring, drawn from ``rng``."""
+    log_ms = rng.normal(math.log(RESPONSE_MEDIAN_MS), RESPONSE_LOG_SIGMA, size=shape)
+    return np.clip(np.rint(np.exp(log_ms)), RESPONSE_MIN_MS, RESPONSE_MAX_MS).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class TeacherCrowdLabels:
+    """A crowd of one teacher model's participants: their answers to every labelled action.
+
+    Columns follow ``study.labelled_actions()`` order.
+    """
+
+    teacher: TeacherModel
+    answer: np.ndarray
+    """int64 ``(n_participants, n_actions)``: +1 "good", -1 "bad", 0 "not sure" (the model is silent)"""
+    response_ms: np.ndarray
+    """int64 ``(n_participants, n_actions)``: milliseconds to answer"""
+    accuracy: np.ndarray
+    """float64 ``(n_participants,)``: each participant's accuracy factor (``run_accuracy``; 1 but for a crowd)"""
+    oracle_good: np.ndarray
+    """bool ``(n_actions,)``: the true-goal oracle of each action (ground truth)"""
+
+    def realised_accuracy(self) -> float:
+        """Fraction of the spoken answers ("good" or "bad") that agree with the true-goal oracle."""
+        spoken = self.answer != 0
+        return float(np.mean((self.answer == 1)[spoken] == np.broadcast_to(self.oracle_good, self.answer.shape)[spoken]))
+
+
+def draw_teacher_crowd(study: StudyDefinition, n_participants: int, teacher: TeacherModel, seed: int) -> TeacherCrowdLabels:
+    """Draw ``n_participants`` participants answering every labelled action as ``teacher`` does.
+
+    Participant i is run i of the model (its accuracy ``teacher.run_accuracy(seed, [i])``);
+    from ``default_rng(seed)`` come the answers' uniforms ``(n, n_actions)``, then the response
+    times, so the same seed gives the same crowd whatever order or concurrency it is sent in.
+    """
+    if n_participants < 1:
+        raise ValueError(f"--participants must be at least 1, got {n_participants}")
+    actions = study.labelled_actions()
+    task = teacher_task(study)
+    tables: TeacherTables = teacher.tables(task, 1.0)
+    states = [task.state_index((la.state[0], la.state[1])) for la in actions]
+    accuracy = teacher.run_accuracy(seed, np.arange(n_participants))
+    rng = np.random.default_rng(seed)
+    u = rng.random((n_participants, len(actions)))
+    answer = np.array([[teacher_answer(tables, s, la.action, float(u[i, j]), float(accuracy[i]))
+                        for j, (s, la) in enumerate(zip(states, actions))] for i in range(n_participants)], dtype=np.int64)
+    oracle = np.array([la.oracle_good for la in actions], dtype=bool)
+    return TeacherCrowdLabels(teacher, answer, response_times(rng, (n_participants, len(actions))), accuracy, oracle)

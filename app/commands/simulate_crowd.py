@@ -11,6 +11,10 @@ participants. ``response_ms`` is reported, not waited for.
 /api/teach/session, then answers every move the server's learner shows with POST
 /api/teach/answer until every taught episode is done, and POST /api/teach/complete.
 Its answers follow the same noise model (:mod:`pipeline.teach_crowd`).
+
+``--teacher NAME[:key=value,...]`` (label and teach modes): each participant answers as that
+teacher model of :mod:`pipeline.teacher` does instead ("not sure" / "none" where it is silent);
+``--accuracy`` then does not apply.
 """
 
 from __future__ import annotations
@@ -20,14 +24,23 @@ from typing import get_args
 
 from pipeline.study import DEFAULT_MODE, ModeName, load_study
 
+#: The noise model's target accuracy: the paper's 57.5 % (pipeline.crowd).
+DEFAULT_ACCURACY = 0.575
+
 HELP = "Send synthetic participants (platform synthetic, documented noise model) through a running study server."
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pipeline.teacher import TEACHERS
+
     parser.add_argument("--participants", type=int, default=10, help="synthetic participants (default 10)")
     parser.add_argument(
-        "--accuracy", type=float, default=0.575, help="expected fraction of labels agreeing with the true goal (default 0.575)"
+        "--accuracy", type=float, default=None,
+        help=f"expected fraction of labels agreeing with the true goal (default {DEFAULT_ACCURACY})"
     )
+    parser.add_argument("--teacher", metavar="NAME[:k=v,...]", default=None,
+                        help="label and teach modes: participants answer as this teacher model "
+                             f"({', '.join(TEACHERS)}; e.g. mistake:error=0.3) instead of the noise model at --accuracy")
     parser.add_argument("--seed", type=int, default=0, help="seed of the crowd's labels and response times (default 0)")
     parser.add_argument("--url", default="http://127.0.0.1:8000", help="base URL of the study server (default http://127.0.0.1:8000)")
     parser.add_argument("--concurrency", type=int, default=4, help="participants taking part at the same time (default 4)")
@@ -43,13 +56,19 @@ def run(args: argparse.Namespace) -> int:
     from app.core.config import load_settings
     from app.modes import mode_of
     from app.modes.crowd import CrowdOptions
+    from pipeline.teacher import make_teacher
 
     if args.concurrency < 1:
         raise ValueError(f"--concurrency must be at least 1, got {args.concurrency}")
+    if args.teacher is not None:
+        if args.accuracy is not None:
+            raise ValueError("simulate-crowd: pass --teacher or --accuracy, not both (a teacher model has its own accuracy)")
+        make_teacher(args.teacher)  # a bad name or parameter fails here, before any request
     study = load_study(args.study if args.study is not None else load_settings().STUDY_FILE)
     if args.mode != study.mode:
         raise ValueError(f"simulate-crowd: study {study.id!r} is in the {study.mode} mode; pass --mode {study.mode}")
-    options = CrowdOptions(url=args.url, participants=args.participants, accuracy=args.accuracy, seed=args.seed,
-                           concurrency=args.concurrency, timeout=args.timeout)
+    options = CrowdOptions(url=args.url, participants=args.participants, seed=args.seed, concurrency=args.concurrency,
+                           accuracy=DEFAULT_ACCURACY if args.accuracy is None else args.accuracy,
+                           timeout=args.timeout, teacher=args.teacher)
     print(mode_of(study).crowd(options, study))  # the study mode's own crowd (app.modes)
     return 0

@@ -23,6 +23,8 @@ def run_crowd(options: CrowdOptions, study: StudyDefinition) -> str:
 
     if options.participants < 1:
         raise ValueError(f"--participants must be at least 1, got {options.participants}")
+    if options.teacher is not None:  # the teacher models judge single moves, not pairs of clips
+        raise ValueError("--teacher: the compare mode's comparers have their own model (pass --accuracy)")
     plan = plan_for(study)
     crowd = boltzmann_crowd(plan, options.participants, options.accuracy, options.seed)
     agreeing, answered = [0] * options.participants, [0] * options.participants

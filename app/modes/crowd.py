@@ -29,6 +29,9 @@ class CrowdOptions:
     concurrency: int
     #: seconds per request
     timeout: float
+    #: a teacher model of pipeline.teacher (``NAME[:key=value,...]``) the participants answer as,
+    #: instead of the noise model at ``accuracy``
+    teacher: str | None = None
 
 
 def send_crowd(options: CrowdOptions, study: StudyDefinition, *, check: Callable[[dict], None] | None = None,

@@ -20,13 +20,25 @@ def page_config(rs: RunningStudy, _runtime: None) -> dict:
 
 
 def run_crowd(options: CrowdOptions, study: StudyDefinition) -> str:
-    """Synthetic participants label every move of their clip order (pipeline.crowd's noise model;
-    practice and catch moves answered as told) and complete; the summary line."""
+    """Synthetic participants label every move of their clip order (pipeline.crowd's noise model, or
+    the teacher model ``options.teacher``; practice and catch moves answered as told) and complete;
+    the summary line."""
+    from pipeline.crowd import draw_crowd, draw_teacher_crowd
+    from pipeline.teacher import make_teacher
+
+    if options.teacher is not None:
+        return teacher_crowd(options, study, draw_teacher_crowd(study, options.participants, make_teacher(options.teacher),
+                                                                options.seed))
+    crowd = draw_crowd(study, options.participants, options.accuracy, options.seed)
+    runs = send_labels(options, study, lambda i, j: "good" if crowd.good[i, j] else "bad", crowd.response_ms)
+    return crowd_summary(options, study, crowd, runs)
+
+
+def send_labels(options: CrowdOptions, study: StudyDefinition, label, response_ms) -> list:
+    """Send the crowd whose participant i labels analysed action j ``label(i, j)`` in
+    ``response_ms[i, j]`` ms (practice and catch moves: as told, in the participant's median time)."""
     import numpy as np
 
-    from pipeline.crowd import draw_crowd
-
-    crowd = draw_crowd(study, options.participants, options.accuracy, options.seed)
     index = {(la.clip, la.step): j for j, la in enumerate(study.labelled_actions())}
     # practice and catch moves: the simulated crowd is attentive (it answers them as told)
     checks = {(la.clip, la.step): la.expected_label for la in study.shown_actions() if la.role != "main"}
@@ -35,9 +47,9 @@ def run_crowd(options: CrowdOptions, study: StudyDefinition) -> str:
     def answers(i: int):
         def answer(clip: int, step: int) -> tuple[str, int]:
             if (clip, step) in checks:
-                return checks[(clip, step)], int(np.median(crowd.response_ms[i]))
+                return checks[(clip, step)], int(np.median(response_ms[i]))
             j = index[(clip, step)]
-            return ("good" if crowd.good[i, j] else "bad"), int(crowd.response_ms[i, j])
+            return label(i, j), int(response_ms[i, j])
         return answer
 
     def same_clips(info: dict) -> None:
@@ -46,9 +58,19 @@ def run_crowd(options: CrowdOptions, study: StudyDefinition) -> str:
         if server_steps != ours:
             raise ValueError(f"the server's clips {server_steps} differ from study {study.id!r}'s {ours}")
 
-    runs = send_crowd(options, study, check=same_clips, answers=answers,
+    return send_crowd(options, study, check=same_clips, answers=answers,
                       comprehension=comprehension.correct if comprehension is not None else None)
-    return crowd_summary(options, study, crowd, runs)
+
+
+def teacher_crowd(options: CrowdOptions, study: StudyDefinition, crowd) -> str:
+    """Send a teacher model's crowd (pipeline.crowd.TeacherCrowdLabels: "not sure" where it is
+    silent); the summary line."""
+    text = {1: "good", -1: "bad", 0: "not_sure"}
+    runs = send_labels(options, study, lambda i, j: text[int(crowd.answer[i, j])], crowd.response_ms)
+    stored = sum(len(r.acknowledged) for r in runs)
+    return (f"simulate-crowd: {options.participants} participants completed, {stored} labels stored by {options.url} "
+            f"as teacher {crowd.teacher.describe()}; {int((crowd.answer == 0).sum())} analysed moves answered not sure, "
+            f"realised accuracy {crowd.realised_accuracy():.4f} against the true-goal oracle over the others")
 
 
 def crowd_summary(options: CrowdOptions, study: StudyDefinition, crowd, runs: list) -> str:

@@ -24,30 +24,44 @@ def atlas_summary(atlas: Assets) -> str:
 
 def run_crowd(options: CrowdOptions, study: StudyDefinition) -> str:
     """Synthetic participants each teach their own learner to the end (pipeline.teach_crowd,
-    the same noise model as the label mode's crowd); the summary line."""
-    from pipeline.crowd import crowd_model
+    the same noise model as the label mode's crowd, or the teacher model ``options.teacher``);
+    the summary line."""
+    from pipeline.crowd import crowd_model, teacher_task
     from pipeline.teach import plan_for
-    from pipeline.teach_crowd import TeachingParticipant
-    from pipeline.teacher import true_feedback
+    from pipeline.teach_crowd import TeacherParticipant, TeachingParticipant
+    from pipeline.teacher import make_teacher, true_feedback
 
     if options.participants < 1:
         raise ValueError(f"--participants must be at least 1, got {options.participants}")
     if study.teach is None:  # pipeline.study gives every teach-mode study its [teach] settings
         raise ValueError(f"study {study.id!r} is not in the teach mode")
-    model = crowd_model(study, options.accuracy)
     task = plan_for(study.teach, study.grid_size, study.start, study.goal, study.distractor,
                     study.steps_per_episode).task
     truth = true_feedback(task)
-    crowd = [TeachingParticipant(model, task, study.objects_cell(study.told_goal), options.seed, i)
-             for i in range(options.participants)]
+    crowd: list[TeachingParticipant] | list[TeacherParticipant]
+    if options.teacher is not None:
+        teacher = make_teacher(options.teacher)
+        taught = teacher_task(study)
+        tables = teacher.tables(taught, 1.0)
+        crowd = [TeacherParticipant(teacher, tables, taught, options.seed, i) for i in range(options.participants)]
+        said = f"as teacher {teacher.describe()}"
+    else:
+        model = crowd_model(study, options.accuracy)
+        crowd = [TeachingParticipant(model, task, study.objects_cell(study.told_goal), options.seed, i)
+                 for i in range(options.participants)]
+        said = (f"(target {options.accuracy}; model: told-goal fraction {model.told_fraction:.3f}, flip "
+                f"probability {model.flip_probability:.3f})")
     answered = [0] * options.participants
     agreeing = [0] * options.participants
+    silent = [0] * options.participants
 
     def teach_answers(i: int):
         def answer(move: dict) -> tuple[str, int]:
             text, ms = crowd[i].answer(move["state"], move["action"])
-            answered[i] += 1
-            agreeing[i] += (text == "good") == (truth[task.state_index(tuple(move["state"])), move["action"]] == 1)
+            if text != "none":
+                answered[i] += 1
+                agreeing[i] += (text == "good") == (truth[task.state_index(tuple(move["state"])), move["action"]] == 1)
+            silent[i] += text == "none"
             return text, ms
         return answer
 
@@ -56,10 +70,10 @@ def run_crowd(options: CrowdOptions, study: StudyDefinition) -> str:
     send_crowd(options, study, teach_answers=teach_answers,
                comprehension=check.correct if check is not None else None)
     total = sum(answered)
+    accuracy = f"{sum(agreeing) / total:.4f}" if total else "n/a"
+    quiet = f" and {sum(silent)} none" if options.teacher is not None else ""
     return (f"simulate-crowd: {options.participants} participants taught their learners to the end, {total} "
-            f"answers sent to {options.url}; realised accuracy {sum(agreeing) / total:.4f} against the true-goal "
-            f"oracle (target {options.accuracy}; model: told-goal fraction {model.told_fraction:.3f}, flip "
-            f"probability {model.flip_probability:.3f})")
+            f"answers{quiet} sent to {options.url}; realised accuracy {accuracy} against the true-goal oracle {said}")
 
 
 TEACH = StudyMode(

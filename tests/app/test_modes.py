@@ -197,3 +197,15 @@ def test_simulate_crowd_counts_the_labels_the_server_stored():
     line = crowd_summary(options, study, draw_crowd(study, 10, 0.575, 0), runs)
     assert f"{10 * len(shown)} labels stored by http://study.test" in line
     assert f"({10 * len(study.labelled_actions())} of analysed moves, {10 * (len(shown) - 12)} practice and catch)" in line
+
+
+@pytest.mark.parametrize(("extra", "says"), [
+    (["--teacher", "nobody"], "unknown teacher 'nobody'"),
+    (["--teacher", "mistake:error=0.2", "--accuracy", "0.7"], "pass --teacher or --accuracy, not both"),
+])
+def test_simulate_crowd_refuses_a_bad_teacher_in_one_line(capsys, extra, says):
+    from app.cli import main
+
+    assert main(["simulate-crowd", "--url", "http://127.0.0.1:1", *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and says in err

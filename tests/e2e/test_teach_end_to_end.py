@@ -4,6 +4,7 @@ teach-replay reproduces every session and teach-report writes its JSON, Markdown
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 
 import pytest
@@ -53,3 +54,14 @@ def test_a_synthetic_crowd_teaches_then_replay_and_report(server, tmp_path, caps
     again = tmp_path / "again"
     assert main(["teach-report", "--db", db, "--out", str(again), "--runs", "3"]) == 0
     assert (again / "report.md").read_text() == markdown
+
+
+def test_a_teacher_model_crowd_teaches_through_the_server(small_teach_server, capsys):
+    # B-Pref's skip teacher at horizon 0 speaks only about moves onto the goal: the rest is "none"
+    url, _ = small_teach_server
+    assert main(["simulate-crowd", "--mode", "teach", "--participants", "2", "--seed", "1", "--teacher", "skip:horizon=0",
+                 "--url", url, "--study", str(TEACH_TOML)]) == 0
+    printed = capsys.readouterr().out
+    assert "2 participants taught their learners to the end" in printed and "'name': 'skip', 'horizon': 0" in printed
+    spoken, silent = (int(n) for n in re.search(r"(\d+) answers and (\d+) none sent", printed).groups())
+    assert spoken + silent == 2 * 2 * 4 and silent > 0
