@@ -294,8 +294,11 @@ def _parallel_results(config: SweepConfig, chunks: list[_Chunk], jobs: int, back
         yield from (run_chunk(config, c) for c in chunks)
         return
     if backend != "loky":
+        # Ray's joblib backend is a multiprocessing pool, which returns no generator: its
+        # results come as one list (chunk by chunk, so the sweep's files are the same)
+        return_as = "list" if backend == "ray" else "generator_unordered"
         with _cluster_backend(backend, jobs, scheduler):
-            yield from Parallel(return_as="generator_unordered")(delayed(run_chunk)(config, c) for c in chunks)
+            yield from Parallel(return_as=return_as)(delayed(run_chunk)(config, c) for c in chunks)
         return
     try:
         with parallel_config(backend="loky", n_jobs=jobs):
@@ -311,8 +314,9 @@ def _cluster_backend(backend: str, jobs: int, scheduler: str | None = None) -> I
     Dask: a client to ``scheduler`` (closed on exit) if given; else the current
     ``distributed.Client`` if one exists, else a new client to
     ``DASK_SCHEDULER_ADDRESS`` (dask's own setting; without it dask starts a
-    local cluster). Ray: ``ray.init(address=RAY_ADDRESS or "auto")``. With
-    ``jobs`` 1 every worker of the cluster is used.
+    local cluster). Ray: ``ray.init(address=RAY_ADDRESS or "auto")`` unless this
+    process is connected already (then it stays connected; else it disconnects on exit).
+    With ``jobs`` 1 every worker of the cluster is used.
     """
     import os
 
@@ -338,11 +342,16 @@ def _cluster_backend(backend: str, jobs: int, scheduler: str | None = None) -> I
     import ray
     from ray.util.joblib import register_ray
 
-    if not ray.is_initialized():
-        ray.init(address=os.environ.get("RAY_ADDRESS", "auto"))
+    connect = not ray.is_initialized()
+    if connect:
+        ray.init(address=os.environ.get("RAY_ADDRESS", "auto"), logging_level="ERROR", log_to_driver=False)
     register_ray()
-    with parallel_config(backend="ray", n_jobs=n_jobs):
-        yield
+    try:
+        with parallel_config(backend="ray", n_jobs=n_jobs):
+            yield
+    finally:
+        if connect:
+            ray.shutdown()
 
 
 def release_workers() -> None:

@@ -130,7 +130,7 @@ def test_check_writable(tmp_path):
         check_writable(tmp_path / "file" / "out")
 
 
-def test_check_backend():
+def test_check_backend(without_ray):
     check_backend("loky")
     check_backend("dask")
     with pytest.raises(ValueError, match="unknown backend"):

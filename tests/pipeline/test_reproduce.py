@@ -184,7 +184,7 @@ def test_held_options_from_the_command_line_are_recorded():
      (["--episodes", "1"], "--episodes must be at least 2"), (["--backend", "ray"], "pip install 'clear-study[ray]'"),
      (["--clear-prior", "flat"], "invalid choice"), (["--off-grid", "wrap"], "invalid choice")],
 )
-def test_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys, without_ray, extra, message):
     assert main([*TINY, "--out", str(tmp_path), *extra]) == 2
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.strip()]

@@ -90,7 +90,7 @@ def test_the_numpy_kernel_writes_the_same_results(tmp_path):
         (["--filter", "clear-bayes", "--clear-prediction", "sample"], "prediction must be 'argmax'"),
     ],
 )
-def test_bad_input_exits_2_with_one_line(tmp_path, capsys, extra, message):
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys, without_ray, extra, message):
     assert main([*TINY, "--out", str(tmp_path / "out"), *extra]) == 2
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line.strip()]
