@@ -24,18 +24,20 @@ choices, and replays them through the same functions.
   The ensemble is refitted once every ``refit_every`` answers, from the first answers in
   the order they were stored; which answers a pair saw is stored with it (its ``basis``),
   so the pair is a function of (settings, seed, participant, trial, those answers) and
-  ``compare-replay`` recomputes it.
+  ``compare-replay`` recomputes it. (The server fits beside its writer and chooses from the
+  last ensemble whose fit has finished, so a pair's basis may lag: see app.services.compare.)
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cache, cached_property
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from threadpoolctl import ThreadpoolController
 
 from pipeline.actions import ACTIONS, action_between
 from pipeline.task import Cell, ReachTask
@@ -130,6 +132,18 @@ class Pair:
     expected: str | None = None
 
 
+@dataclass(frozen=True)
+class Fitted:
+    """What a basis gives a pair's choice: the reward ensemble fitted to its answers and the pool it makes."""
+
+    models: np.ndarray
+    """``(ensemble, S)``: the bootstrap reward models (:meth:`ComparePlan.ensemble`)."""
+    pool: list[Clip]
+    """The clips main pairs are drawn from (:meth:`ComparePlan.pool`)."""
+    scores: np.ndarray
+    """``(ensemble, len(pool))``: each model's return of each pool clip."""
+
+
 def features(task: ReachTask, clip: Clip) -> np.ndarray:
     """``(S,)`` float64: how often the clip enters each cell (the one-hot of each move's next cell, summed)."""
     phi = np.zeros(task.n_states)
@@ -187,14 +201,27 @@ def fit_bradley_terry(differences: np.ndarray, y: np.ndarray, weights: np.ndarra
     return w
 
 
+@cache
+def _blas() -> ThreadpoolController:
+    """The process's BLAS thread pools (inspected once: threadpoolctl reads the loaded libraries)."""
+    return ThreadpoolController()
+
+
 def bootstrap_ensemble(differences: np.ndarray, y: np.ndarray, n_models: int, l2: float,
                        rng: np.random.Generator) -> np.ndarray:
-    """``(n_models, F)``: one Bradley-Terry fit per bootstrap resample (multinomial counts) of the ``n`` answers."""
+    """``(n_models, F)``: one Bradley-Terry fit per bootstrap resample (multinomial counts) of the ``n`` answers.
+
+    BLAS runs on one thread here. Why: the matrices are small ((n, F) with F the grid's cells),
+    and OpenBLAS's threads spin for work: on a busy 2-core machine a 5-model fit of 2,400 answers
+    took 430 ms of CPU with its threads and 18 ms without (BENCHMARKS.md, compare mode). One
+    thread also keeps the sums in one order wherever the fit runs (the server, compare-replay).
+    """
     n = differences.shape[0]
     models = np.zeros((n_models, differences.shape[1]))
-    for m in range(n_models):
-        counts = rng.multinomial(n, np.full(n, 1.0 / n)).astype(np.float64) if n else np.zeros(0)
-        models[m] = fit_bradley_terry(differences, y, counts, l2)
+    with _blas().limit(limits=1, user_api="blas"):
+        for m in range(n_models):
+            counts = rng.multinomial(n, np.full(n, 1.0 / n)).astype(np.float64) if n else np.zeros(0)
+            models[m] = fit_bradley_terry(differences, y, counts, l2)
     return models
 
 
@@ -322,13 +349,20 @@ class ComparePlan:
         self._pools[key] = out
         return out
 
+    def fitted(self, answers: Sequence[Comparison]) -> Fitted:
+        """The :class:`Fitted` of a basis's ``answers``: the ensemble, the pool and their scores."""
+        models, pool = self.ensemble(answers), self.pool(answers)
+        return Fitted(models, pool, models @ np.array([self.features_of(c) for c in pool]).T)
+
     # ------------------------------------------------------------------ choosing a pair
     def choose(self, participant: int, seq: int, answers: Sequence[Comparison],
-               shown: Sequence[tuple[str, str]] = ()) -> Pair:
+               shown: Sequence[tuple[str, str]] = (), fitted: Fitted | None = None) -> Pair:
         """The ``seq``-th pair of participant ``participant`` given the first main ``answers`` (its basis).
 
         ``shown``: the (left key, right key) pairs this participant has seen; a main pair is
         one not yet shown to them while any is left. Left and right are a seeded coin.
+        ``fitted``: ``self.fitted(answers)`` when the caller has it already (the server fits
+        beside its writer); the same pair either way.
         """
         s = self.settings
         rng = np.random.default_rng([s.seed, 4, participant, seq])
@@ -338,7 +372,11 @@ class ComparePlan:
             if rng.random() < 0.5:
                 return Pair("catch", better, worse, "left")
             return Pair("catch", worse, better, "right")
-        pool = self.pool(answers) if role == "main" else [c for c in self.fixed if c.source.startswith("path:")]
+        if role == "main":
+            fitted = fitted if fitted is not None else self.fitted(answers)
+            pool = fitted.pool
+        else:
+            pool = [c for c in self.fixed if c.source.startswith("path:")]
         pool = pool if len(pool) >= 2 else self.fixed
         candidates = [(i, j) for i in range(len(pool)) for j in range(i + 1, len(pool))]
         seen = {frozenset(p) for p in shown}
@@ -346,7 +384,9 @@ class ComparePlan:
         candidates = fresh or candidates
         order = rng.permutation(len(candidates))
         if role == "main" and s.selection == "active":
-            scores = self.ensemble(answers) @ np.array([self.features_of(c) for c in pool]).T  # (models, clips)
+            assert fitted is not None  # set above for a main pair
+            scores = fitted.scores if pool is fitted.pool else \
+                fitted.models @ np.array([self.features_of(c) for c in pool]).T  # (models, clips)
             i, j = np.array([candidates[k] for k in order]).T
             spread = (0.5 * (1.0 + np.tanh(0.5 * (scores[:, i] - scores[:, j])))).var(axis=0)
             # the first maximum in the seeded order: ties (e.g. before any answer) are broken at random

@@ -3,7 +3,13 @@
 A pair is chosen when the page asks for the next one (:func:`next_trial`), by
 :meth:`pipeline.compare.ComparePlan.choose` from the main answers stored so far (the first
 ``basis`` of them, in the order stored), and written as a ``compare_trials`` row before it
-is shown, with ``ready_at_ms``: the time both clips will have finished playing. An answer
+is shown, with ``ready_at_ms``: the time both clips will have finished playing.
+
+The basis is the newest multiple of ``refit_every`` whose ensemble this process has finished
+fitting (:class:`CompareRuntime`): a fit runs in its own thread on the committed answers, so
+neither the pair's request nor any answer waits for it, and pairs are chosen from the
+ensemble before until it is done. The basis is stored with the pair, so ``compare-replay``
+recomputes the pair from the same answers. An answer
 counts only after that (the server knows the clips' lengths from the move atlas), and only
 once it is committed. The answer is saved by the database's label store
 (app.services.stores: SQLite's group commit, PostgreSQL through :func:`answer`), both with
@@ -12,9 +18,11 @@ the rules here (:func:`check_answer`, :func:`answer_body`).
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
@@ -23,10 +31,13 @@ from sqlalchemy.orm import Session
 from app.core.db import write_transaction
 from app.models import FINISHED, CompareTrial, Comparison, Participant, utcnow
 from app.rendering.atlas import MoveAtlas, check_atlas
+from app.services.labels import FINISHED_DETAIL
 from app.services.participants import CurrentParticipant, completion_code_of, submit_instructions
 from app.services.study import RunningStudy
 from pipeline.actions import ACTIONS
-from pipeline.compare import Clip, ComparePlan, Comparison as Answer, plan_for
+from pipeline.compare import Clip, ComparePlan, Comparison as Answer, Fitted, plan_for
+
+log = logging.getLogger(__name__)
 
 #: the 409's detail of an answer sent before both clips have finished playing
 TOO_EARLY = "both videos must finish playing before an answer counts; nothing was saved"
@@ -41,7 +52,15 @@ def now_ms() -> int:
 
 
 class CompareRuntime:
-    """The running study's plan and move atlas; the lock that keeps one process's pair choices in turn."""
+    """The running study's plan and move atlas, the main answers read so far, and the ensembles fitted.
+
+    A pair is chosen from the newest ensemble fitted (:meth:`fitted_basis`); when the stored
+    answers make a newer basis due, its fit starts after the COMMIT of the transaction that
+    read them (:meth:`start_due_fit`), in this runtime's one fit thread, on those committed
+    answers. Why: the 5 bootstrap fits over every stored answer take 2-20 ms of CPU (2,400
+    answers: 18 ms); in the SQLite writer's transaction every answer queued behind them waited
+    (answer p99 3.7 s at 200 comparers, BENCHMARKS.md).
+    """
 
     def __init__(self, rs: RunningStudy, atlas: MoveAtlas) -> None:
         self.rs = rs
@@ -56,6 +75,15 @@ class CompareRuntime:
         self._answers_lock = threading.Lock()
         #: clip_view's answers by clip key
         self._views: dict[str, dict] = {}
+        #: the newest basis fitted in this process and its ensemble (basis 0: no answer, nothing to wait for)
+        self._ready: tuple[int, Fitted] = (0, self.plan.fitted([]))
+        #: the basis a pair found due in the open transaction; the committed answers the next fit is for
+        self._wanted = 0
+        self._due: list[Answer] = []
+        self._fitting = False
+        self._fit_lock = threading.Lock()
+        #: its thread ends when the runtime is collected (ThreadPoolExecutor's own rule)
+        self._fits = ThreadPoolExecutor(max_workers=1, thread_name_prefix="compare-refit")
 
     def main_answers(self, db: Session, basis: int) -> list[Answer]:
         """The study's first ``basis`` main answers in the order stored (as :func:`stored_main_answers`)."""
@@ -76,8 +104,58 @@ class CompareRuntime:
 
     def forget_answers(self) -> None:
         """Drop the answers read so far: a transaction that read some of them rolled back (they are read again)."""
+        with self._fit_lock:
+            self._wanted = 0
         with self._answers_lock:
             self._answers, self._last_id = [], 0
+
+    def fitted_basis(self, n_main: int, answers: Callable[[int], list[Answer]]) -> tuple[int, Fitted]:
+        """(basis, its Fitted) for a pair chosen now, with ``n_main`` main answers stored: the newest fitted.
+
+        When a newer basis is due (:meth:`ComparePlan.basis` of ``n_main``), ``answers(due)``
+        reads its answers in the caller's transaction and its fit is asked for; it starts
+        once that transaction has committed (:meth:`start_due_fit`). Never waits for a fit.
+        """
+        due = self.plan.basis(n_main)
+        with self._fit_lock:
+            basis, fitted = self._ready
+        if due > basis:
+            answers(due)
+            with self._fit_lock:
+                self._wanted = max(self._wanted, due)
+        return basis, fitted
+
+    def start_due_fit(self) -> None:
+        """After the COMMIT of a transaction that chose a pair: fit the basis it found due, in the fit thread.
+
+        The answers are taken now, when every answer read is committed; a fit already running
+        takes them up when it ends (each fit is for the newest basis due, so bases may be skipped).
+        """
+        with self._fit_lock:
+            wanted, self._wanted = self._wanted, 0
+            with self._answers_lock:
+                if len(self._due) < wanted <= len(self._answers):
+                    self._due = self._answers[:wanted]
+            if len(self._due) > self._ready[0] and not self._fitting:
+                self._fitting = True
+                self._fits.submit(self._fit)
+
+    def _fit(self) -> None:
+        """The fit thread: fit the answers due until the newest is fitted."""
+        try:
+            while True:
+                with self._fit_lock:
+                    answers = self._due
+                    if len(answers) <= self._ready[0]:
+                        return
+                fitted = self.plan.fitted(answers)
+                with self._fit_lock:
+                    self._ready = (len(answers), fitted)
+        except Exception:  # pairs go on with the ensemble before; the next pair's request asks again
+            log.exception("compare: the ensemble's fit failed")
+        finally:
+            with self._fit_lock:
+                self._fitting = False
 
     def clip_view(self, clip: Clip) -> dict:
         """What the page plays for a clip: its moves as atlas segments (URLs under /atlas), and its length.
@@ -148,7 +226,7 @@ def answer(db: Session, rt: CompareRuntime, who: CurrentParticipant, seq: int, c
     so that answers commit in the order of their ids, which a pair's basis counts).
     """
     if who.status in FINISHED:
-        raise CompareConflict("this session has ended; its answers are final")
+        raise CompareConflict(FINISHED_DETAIL)
     with write_transaction(db):
         if serialise is not None:
             serialise(db)
@@ -229,9 +307,11 @@ def new_trial(rt: CompareRuntime, participant_id: int, seq: int, n_main: int,
 
     ``n_main``: the study's main answers stored; ``answers(basis)`` the first ``basis`` of them;
     ``shown_main``: the (left key, right key) of the participant's main pairs shown so far.
+    The pair's basis is :meth:`CompareRuntime.fitted_basis`'s; the caller calls
+    :meth:`CompareRuntime.start_due_fit` after its COMMIT.
     """
-    basis = rt.plan.basis(n_main)
-    pair = rt.plan.choose(participant_id, seq, answers(basis), shown_main)
+    basis, fitted = rt.fitted_basis(n_main, answers)
+    pair = rt.plan.choose(participant_id, seq, answers(basis), shown_main, fitted)
     watch = rt.watch_ms(pair.left, pair.right)
     now = utcnow()
     return {"participant_id": participant_id, "seq": seq, "role": pair.role, "left": pair.left.to_dict(),
@@ -271,6 +351,7 @@ def next_trial(db: Session, rt: CompareRuntime, who: CurrentParticipant) -> dict
                 db.add(CompareTrial(**values))
         except IntegrityError:  # another process showed this participant's pair meanwhile: read it
             continue
+        rt.start_due_fit()
         return trial_body(rt, shown_pair(values), answered)
     raise CompareConflict("the next pair could not be stored; try again")
 

@@ -3,6 +3,8 @@ committed, retries are safe, the catch pairs decide the outcome, and every shown
 
 from __future__ import annotations
 
+import threading
+
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
@@ -11,8 +13,9 @@ from app.main import create_app
 from app.models import CompareTrial, Comparison, Participant
 from app.rendering.atlas import write_placeholder_atlas
 from app.services import compare as compare_service
+from app.services.labels import FINISHED_DETAIL
 from app.study_media import write_placeholder_media
-from pipeline.compare import plan_for
+from pipeline.compare import ComparePlan, plan_for
 from pipeline.study import load_study
 from tests.app.utils.participants import admin_headers, start_participant
 
@@ -141,7 +144,7 @@ def test_a_failed_catch_pair_ends_with_failed_checks_and_the_pair_needs_the_chec
         state = next_pair(compare_client, session)
     r = compare_client.post("/api/compare/complete", headers=session["headers"])
     assert r.status_code == 200 and db.execute(select(Participant.outcome)).scalar_one() == "failed_checks"
-    assert answer(compare_client, session, 0, expect=409)["detail"].startswith("this session has ended")
+    assert answer(compare_client, session, 0, expect=409)["detail"] == FINISHED_DETAIL
 
 
 def test_the_other_modes_endpoints_answer_404_in_a_compare_study(compare_client):
@@ -159,3 +162,58 @@ def test_the_compare_endpoints_answer_404_in_a_label_study(client):
         r = client.request(method, path, json={"seq": 0, "choice": "left", "response_ms": 1}, headers=session["headers"])
         assert r.status_code == 404 and r.json()["detail"] == \
             f"this study is in the label mode; {path} is the compare mode's", (path, r.text)
+
+
+def test_no_request_waits_for_the_ensembles_fit_and_the_pairs_replay_exactly(settings, compare_study, compare_assets,
+                                                                           db, watched, monkeypatch):
+    """A fit held on an event: the pair asked for meanwhile is chosen from the ensemble before (its stored
+    basis), the answer to it commits, and once the fit is let go the next pairs use it; all replay exactly."""
+    assert compare_study.compare is not None
+    study = compare_study.model_copy(update={"compare": compare_study.compare.model_copy(update={"refit_every": 1})})
+    released, fitting = threading.Event(), threading.Event()
+    real_fitted = ComparePlan.fitted
+
+    def held_fit(plan, answers):
+        if answers:  # basis 0 is fitted when the runtime is built
+            fitting.set()
+            assert released.wait(timeout=20), "the test never let the fit go"
+        return real_fitted(plan, answers)
+
+    monkeypatch.setattr(ComparePlan, "fitted", held_fit)
+    media, atlas = compare_assets
+    application = create_app(settings, study=study, media=media, assets=atlas)
+    try:
+        with TestClient(application) as client:
+            rt = application.state.runtime
+            session = begin(client)
+            participant = db.execute(select(Participant.id)).scalar_one()
+
+            def basis(seq: int) -> int:
+                db.expire_all()
+                return db.get_one(CompareTrial, (participant, seq)).basis
+
+            state, bases = next_pair(client, session), []
+            while not fitting.is_set():  # answer until a pair finds basis 1 due and its fit starts
+                answer(client, session, state["current"]["seq"])
+                state = next_pair(client, session)
+                bases.append(basis(state["current"]["seq"]))
+            assert fitting.wait(timeout=20) and not released.is_set()
+            # the fit is held: the pair shown meanwhile is chosen from basis 0, and its answer commits
+            assert bases[-1] == 0
+            seq = state["current"]["seq"]
+            assert answer(client, session, seq)["answered"] == seq + 1
+            state = next_pair(client, session)
+            assert basis(state["current"]["seq"]) == 0 and not released.is_set()
+            released.set()
+            rt._fits.submit(lambda: None).result(timeout=20)  # the fit thread's queue: behind the fit
+            while not state["done"]:
+                answer(client, session, state["current"]["seq"], "right")
+                state = next_pair(client, session)
+                if not state["done"]:
+                    bases.append(basis(state["current"]["seq"]))
+            assert max(bases) >= 2  # the fits let go of were used (a pair's basis: its fit had finished)
+            checked, differences = compare_service.replay(db, rt.plan, study.id)
+            assert checked == rt.plan.trials and differences == []
+    finally:
+        released.set()
+        application.state.engine.dispose()

@@ -711,12 +711,16 @@ class SQLiteCompareWriter(GroupCommitWriter[CompareWrite | CompareTrialWrite]):
 
     def _transaction(self, group: list[CompareWrite | CompareTrialWrite]) -> list:
         try:
-            return super()._transaction(group)
+            outcomes = super()._transaction(group)
         except BaseException:
             # a pair's choice may have read answers of this rolled-back transaction into the runtime
             for write in group:
                 write.runtime.forget_answers()
             raise
+        for write in group:  # a pair found a newer basis due: its fit starts now, on committed answers
+            if isinstance(write, CompareTrialWrite):
+                write.runtime.start_due_fit()
+        return outcomes
 
     def _save(self, conn: sqlite3.Connection, w: CompareWrite | CompareTrialWrite) -> Any:
         if isinstance(w, CompareTrialWrite):
@@ -727,7 +731,7 @@ class SQLiteCompareWriter(GroupCommitWriter[CompareWrite | CompareTrialWrite]):
             return Unauthenticated()
         participant_id, status = who
         if status in FINISHED:
-            return CompareConflict("this session has ended; its answers are final")
+            return CompareConflict(FINISHED_DETAIL)
         row = conn.execute(SQLITE_COMPARE_TRIAL, (participant_id, w.seq)).fetchone()
         trial = None if row is None else (row[0], compare_rules.Clip.from_dict(json.loads(row[1])).key,
                                           compare_rules.Clip.from_dict(json.loads(row[2])).key, row[3])
