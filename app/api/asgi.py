@@ -1,14 +1,23 @@
-"""Plain-ASGI helpers for the fast paths of the label and session routes.
+"""Plain-ASGI helpers for the fast paths of the label, session, teach and compare routes.
 
 `LabelRoute` and `SessionRoute` answer well-formed SQLite requests themselves and hand
-anything else to FastAPI's own handler. These helpers read the body once, give it back
-to FastAPI when the request is handed on, and send the JSON answers the way
+anything else to FastAPI's own handler; :class:`FastPostRoute` does so for a mode's POSTs
+(the teach answer, the compare pair and answer). These helpers read the body once, give it
+back to FastAPI when the request is handed on, and send the JSON answers the way
 `JSONResponse` would.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Awaitable, Callable
+from typing import Any, ClassVar
+
+from fastapi.routing import APIRoute
+from pydantic import BaseModel, ValidationError
+
+#: a fast POST's answer: ``answer(app.state, token, the validated body or None)`` -> (status, JSON body)
+FastAnswer = Callable[[Any, "str | None", Any], Awaitable[tuple[int, dict]]]
 
 
 async def read_body(receive) -> tuple[bytes, dict | None]:
@@ -62,3 +71,36 @@ def token_and_content_type(scope) -> tuple[str | None, bytes | None]:
         elif name == b"content-type":
             content_type = value
     return token, content_type
+
+
+class FastPostRoute(APIRoute):
+    """POSTs of the endpoints named in ``fast`` answered without FastAPI's per-request machinery.
+
+    ``fast`` maps an endpoint's name to (the schema of its JSON body, or None for no body;
+    its answer). Dependency solving, the Request object and its exit stacks cost more than
+    the answer's own work. A well-formed request (a token of at most 128 characters, and a
+    JSON body the schema validates from the raw bytes: strict, exactly what FastAPI's
+    validation of that one schema accepts) is answered here by ``answer``, which the endpoint
+    calls too; anything else (a body that fails validation, an over-long token, every other
+    endpoint) goes to FastAPI's own handler, so errors and the OpenAPI schema stay FastAPI's.
+    """
+
+    fast: ClassVar[dict[str, tuple[type[BaseModel] | None, FastAnswer]]] = {}
+
+    async def handle(self, scope, receive, send) -> None:
+        fast = self.fast.get(self.name) if scope["method"] == "POST" else None
+        if fast is None:
+            return await super().handle(scope, receive, send)
+        schema, answer = fast
+        token, content_type = token_and_content_type(scope)
+        body, interrupted = await read_body(receive)
+        if interrupted is not None or (token is not None and len(token) > 128) or \
+                (schema is not None and content_type != b"application/json"):
+            return await super().handle(scope, replay_receive(body, interrupted, receive), send)
+        request = None
+        if schema is not None:
+            try:
+                request = schema.model_validate_json(body)
+            except ValidationError:
+                return await super().handle(scope, replay_receive(body, None, receive), send)
+        await send_json(send, *await answer(scope["app"].state, token, request))

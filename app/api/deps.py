@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from collections.abc import Awaitable
 from typing import Annotated
 import anyio
 from fastapi import Depends, Header, HTTPException, Request
@@ -13,6 +14,7 @@ from app.core.config import Settings
 from app.core.db import SessionDep
 from app.core.security import admin_session_id, admin_token_matches, url_origin
 from app.services.admin_access import admin_session_revoked
+from app.services.labels import Unauthenticated
 from app.services.limits import client_address
 from app.services.participants import CurrentParticipant, current_participant
 from app.services.study import RunningStudy
@@ -22,6 +24,18 @@ templates = Jinja2Templates(directory=str(TEMPLATES_DIR))
 
 ADMIN_COOKIE = "clear_admin"
 UNAUTHENTICATED = "missing or unknown X-Session-Token; start a session first"
+
+
+async def status_of(call: Awaitable[dict], conflict: type[Exception]) -> tuple[int, dict]:
+    """(status, body) of a mode's store call: 200 with its body, 401, 409 for ``conflict``, 422 for ValueError."""
+    try:
+        return 200, await call
+    except Unauthenticated:
+        return 401, {"detail": UNAUTHENTICATED}
+    except conflict as e:
+        return 409, {"detail": str(e)}
+    except ValueError as e:
+        return 422, {"detail": str(e)}
 
 
 async def get_running_study(request: Request) -> RunningStudy:

@@ -12,13 +12,14 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, require_admin
+from app.api.asgi import FastPostRoute
+from app.api.deps import CurrentParticipantDep, require_admin, status_of
 from app.api.schemas import DAY_MS, CompleteOut, JsonInteger
 from app.core.db import SessionDep
 from app.core.outputs import COMPARE_REPORT_SUBDIR, latest_output_dir, latest_output_file
 from app.services import compare as service
 from app.services.compare import CompareConflict, CompareRuntime
-from app.services.labels import Unauthenticated
+from app.services.stores.base import LabelStore
 
 
 class CompareAnswerIn(BaseModel):
@@ -76,7 +77,31 @@ class CompareAnswerOut(BaseModel):
     done: bool
 
 
-router = APIRouter(prefix="/api/compare", tags=["compare"])
+async def shown(store: LabelStore, rt: CompareRuntime, token: str | None) -> tuple[int, dict]:
+    """(status, body) of POST /api/compare/trial: 200 with the pair to answer, 401 or 409."""
+    return await status_of(store.next_comparison(rt, token), CompareConflict)
+
+
+async def answered(store: LabelStore, rt: CompareRuntime, token: str | None,
+                   body: CompareAnswerIn) -> tuple[int, dict]:
+    """(status, body) of POST /api/compare/answer: 200 once committed, 401, 409 or 422."""
+    return await status_of(store.save_comparison(rt, token, body.seq, body.choice, body.response_ms), CompareConflict)
+
+
+class CompareRoute(FastPostRoute):
+    """POST /api/compare/trial and /answer through :class:`app.api.asgi.FastPostRoute` (:func:`shown`,
+    :func:`answered`).
+
+    Why: FastAPI's request handling was most of a pair's server CPU once the refit left the
+    writer (BENCHMARKS.md, compare mode), as it had been for the teach answer.
+    """
+
+    fast = {"trial": (None, lambda state, token, _body: shown(state.stores.labels, state.runtime, token)),
+            "answer": (CompareAnswerIn, lambda state, token, body: answered(state.stores.labels, state.runtime,
+                                                                            token, body))}
+
+
+router = APIRouter(prefix="/api/compare", tags=["compare"], route_class=CompareRoute)
 
 
 async def get_compare_runtime(request: Request) -> CompareRuntime:
@@ -92,13 +117,8 @@ SessionToken = Annotated[str | None, Header(alias="X-Session-Token", max_length=
              responses={200: {"model": CompareTrialOut}, 401: {}, 409: {}})
 async def trial(request: Request, rt: CompareRuntimeDep, x_session_token: SessionToken = None) -> JSONResponse:
     """The pair to answer now (chosen and stored when first asked for; asked again, the same pair)."""
-    try:
-        out = await request.app.state.stores.labels.next_comparison(rt, x_session_token)
-    except Unauthenticated:
-        return JSONResponse({"detail": UNAUTHENTICATED}, status_code=401)
-    except CompareConflict as e:
-        return JSONResponse({"detail": str(e)}, status_code=409)
-    return JSONResponse(out)
+    status, out = await shown(request.app.state.stores.labels, rt, x_session_token)
+    return JSONResponse(out, status_code=status)
 
 
 @router.post("/answer", response_model=None,
@@ -106,16 +126,8 @@ async def trial(request: Request, rt: CompareRuntimeDep, x_session_token: Sessio
 async def answer(body: CompareAnswerIn, request: Request, rt: CompareRuntimeDep,
                  x_session_token: SessionToken = None) -> JSONResponse:
     """Answer pair ``seq``: 200 only once committed; 409 before both clips have played, or for another pair."""
-    try:
-        out = await request.app.state.stores.labels.save_comparison(rt, x_session_token, body.seq, body.choice,
-                                                                    body.response_ms)
-    except Unauthenticated:
-        return JSONResponse({"detail": UNAUTHENTICATED}, status_code=401)
-    except CompareConflict as e:
-        return JSONResponse({"detail": str(e)}, status_code=409)
-    except ValueError as e:
-        return JSONResponse({"detail": str(e)}, status_code=422)
-    return JSONResponse(out)
+    status, out = await answered(request.app.state.stores.labels, rt, x_session_token, body)
+    return JSONResponse(out, status_code=status)
 
 
 @router.post("/complete", response_model=CompleteOut, responses={401: {}, 409: {}})

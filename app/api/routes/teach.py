@@ -8,60 +8,30 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse
-from fastapi.routing import APIRoute
 from markupsafe import Markup
-from pydantic import ValidationError
 
-from app.api.asgi import read_body, replay_receive, send_json, token_and_content_type
-from app.api.deps import UNAUTHENTICATED, CurrentParticipantDep, require_admin
+from app.api.asgi import FastPostRoute
+from app.api.deps import CurrentParticipantDep, require_admin, status_of
 from app.api.schemas import CompleteOut, TeachAnswerIn, TeachStateOut
 from app.core.db import SessionDep
 from app.core.outputs import TEACH_REPORT_SUBDIR, latest_output_dir, latest_output_file
 from app.services import teach as service
-from app.services.labels import Unauthenticated
 from app.services.stores.base import LabelStore
 from app.services.teach import TeachConflict, TeachRuntime
 
 
-class TeachRoute(APIRoute):
-    """POST /api/teach/answer answered without FastAPI's per-request machinery.
+class TeachRoute(FastPostRoute):
+    """POST /api/teach/answer through :class:`app.api.asgi.FastPostRoute` (:func:`answered`)."""
 
-    Dependency solving, the Request object and its exit stacks cost more than the answer's
-    own work. A well-formed request (a JSON body that TeachAnswerIn validates from the raw
-    bytes: strict, exactly what FastAPI's validation of that one schema accepts) is saved
-    here through the app's label store (``app.state.stores.labels``), with the statuses and
-    details the endpoint gives (:func:`answered`); anything else (a body that fails
-    validation, an over-long token, every other teach endpoint) goes to FastAPI's own
-    handler, so errors and the OpenAPI schema stay FastAPI's.
-    """
-
-    async def handle(self, scope, receive, send) -> None:
-        state = scope["app"].state
-        rt = state.runtime  # app.modes.teach's runtime: this router is mounted in teach studies only
-        if (self.name, scope["method"]) != ("answer", "POST"):
-            return await super().handle(scope, receive, send)
-        token, content_type = token_and_content_type(scope)
-        body, interrupted = await read_body(receive)
-        if interrupted is not None or content_type != b"application/json" or (token is not None and len(token) > 128):
-            return await super().handle(scope, replay_receive(body, interrupted, receive), send)
-        try:
-            request = TeachAnswerIn.model_validate_json(body)
-        except ValidationError:
-            return await super().handle(scope, replay_receive(body, None, receive), send)
-        await send_json(send, *await answered(state.stores.labels, rt, token, request))
+    fast = {"answer": (TeachAnswerIn, lambda state, token, body: answered(state.stores.labels, state.runtime,
+                                                                         token, body))}
 
 
 async def answered(store: LabelStore, rt: TeachRuntime, token: str | None, body: TeachAnswerIn) -> tuple[int, dict]:
     """(status, body) of POST /api/teach/answer: 200 with the state once committed, 401, 409 or 422."""
-    try:
-        return 200, await store.save_answer(rt, token, body.episode, body.step, body.answer, body.response_ms,
-                                            answered_early=body.answered_early, page_hidden=body.page_hidden)
-    except Unauthenticated:
-        return 401, {"detail": UNAUTHENTICATED}
-    except TeachConflict as e:
-        return 409, {"detail": str(e)}
-    except ValueError as e:
-        return 422, {"detail": str(e)}
+    return await status_of(store.save_answer(rt, token, body.episode, body.step, body.answer, body.response_ms,
+                                             answered_early=body.answered_early, page_hidden=body.page_hidden),
+                           TeachConflict)
 
 
 router = APIRouter(prefix="/api/teach", tags=["teach"], route_class=TeachRoute)
