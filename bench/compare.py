@@ -7,7 +7,7 @@ compare study with placeholder clips and move atlas) on loopback. N synthetic co
 browser tab) each start a session, pass the comprehension check and answer every pair,
 waiting until both clips have played (the pair's watch_ms, 2.4 s here) as the page does. The
 answer's latency is measured at the client on loopback (an upper bound of the server's time);
-"steady" is while all N sessions are active. The driver's figures are bench/teach.py's.
+"steady" is while all N sessions are active. The server and the figures are bench/live_crowd.py's, as bench/teach.py's.
 
 Selection (``--selection``): no server. For each synthetic comparer (pipeline.compare_crowd),
 a crowd answers pairs chosen actively and at random (pipeline.compare_crowd.simulate_selection,
@@ -32,19 +32,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
 import random
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from app.crowd_client import KeepAliveClient, SessionRun, take_compare_session
-from app.live_server import LiveServer
-from app.rendering.atlas import write_placeholder_atlas
-from app.study_media import write_placeholder_media
-from bench.teach import percentiles, server_rss_kb
+from bench.live_crowd import percentiles, print_answers, serve_crowd, server_line
 from pipeline.study import load_study
 
 COMPARE_TOML = Path(__file__).resolve().parents[1] / "pipeline" / "studies" / "paper-compare.toml"
@@ -74,30 +69,14 @@ async def crowd(url: str, n: int, seed: int, arrival: float) -> tuple[list, list
 
 
 def speed(concurrency: int, seed: int, arrival: float) -> None:
-    with tempfile.TemporaryDirectory(prefix="bench-compare-") as tmp:
-        data_dir = Path(tmp) / "data"
-        study = load_study(COMPARE_TOML)
-        write_placeholder_media(study, data_dir / "media")
-        write_placeholder_atlas(study, data_dir / "media")
-        env = {"DATA_DIR": str(data_dir), "ADMIN_TOKEN": "bench-admin-token-0123456789", "ENVIRONMENT": "development",
-               "STUDY_FILE": str(COMPARE_TOML), "DATABASE_URL": "", "MEDIA_DIR": "", "ONE_SESSION_PER_WORKER": ""}
-        with LiveServer(Path(tmp) / "server.log", env) as server:
-            rss0, cpu0 = server_rss_kb(server), server.cpu_seconds()
-            t0 = time.perf_counter()
-            latencies, times, trials, ends = asyncio.run(crowd(server.url, concurrency, seed, arrival))
-            elapsed = time.perf_counter() - t0
-            cpu = server.cpu_seconds() - cpu0
-            rss1 = server_rss_kb(server)
-    steady_end = min(ends)
-    steady = [lat for lat, t in zip(latencies, times) if t <= steady_end]
+    run = serve_crowd(COMPARE_TOML, "bench-compare-", lambda url: crowd(url, concurrency, seed, arrival))
+    latencies, times, trials, ends = run.outcome
     n = len(latencies)
     print(f"compare bench: {concurrency} comparers x {n // concurrency} pairs, arriving over {arrival} s, one server "
           "process, SQLite")
-    print(f"  answer, all    ({n} answers, {n / elapsed:.0f}/s over {elapsed:.1f} s): {percentiles(latencies)}")
-    print(f"  answer, steady ({len(steady)} answers while all {concurrency} were active): {percentiles(steady)}")
+    print_answers(run, latencies, times, ends, concurrency, label="answer, ")
     print(f"  next pair (chosen and stored): {percentiles(trials)}")
-    print(f"  server CPU per pair (trial + answer) {1000 * cpu / n:.2f} ms; server RSS {rss0 / 1024:.0f} -> "
-          f"{rss1 / 1024:.0f} MiB; load average (1 min) {os.getloadavg()[0]:.1f}")
+    print(server_line(run, n, "pair (trial + answer)"))
 
 
 def selection(seeds: int, sizes: tuple[int, ...]) -> None:

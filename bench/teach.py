@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
 import random
 import tempfile
 import time
@@ -46,17 +45,10 @@ import numpy as np
 from app.rendering.atlas import write_placeholder_atlas
 from app.study_media import write_placeholder_media
 from pipeline.study import load_study
-from app.live_server import LiveServer
 from app.crowd_client import KeepAliveClient, SessionRun, take_teach_session
+from bench.live_crowd import print_answers, serve_crowd, server_line
 
 TEACH_TOML = Path(__file__).resolve().parents[1] / "pipeline" / "studies" / "paper-teach.toml"
-
-
-def server_rss_kb(server: LiveServer) -> int:
-    for line in Path(f"/proc/{server.process.pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    return 0
 
 
 async def crowd(url: str, n: int, think: float, seed: int) -> tuple[list, list, list]:
@@ -82,12 +74,6 @@ async def crowd(url: str, n: int, think: float, seed: int) -> tuple[list, list, 
     latencies = [ms / 1000 for r in runs for ms in r.latencies_ms["answer"]]
     times = [t for r in runs for t in r.label_acks_at]
     return latencies, times, [r.finished_at for r in runs]
-
-
-def percentiles(values) -> str:
-    v = np.asarray(values) * 1000
-    return (f"p50 {np.percentile(v, 50):.1f} ms, p95 {np.percentile(v, 95):.1f} ms, "
-            f"p99 {np.percentile(v, 99):.1f} ms, max {v.max():.1f} ms")
 
 
 def memory_per_session(n: int) -> float:
@@ -259,30 +245,13 @@ def main() -> int:
         default_curves()
         print(f"  whole command: {time.perf_counter() - wall0:.1f} s wall")
         return 0
-    with tempfile.TemporaryDirectory(prefix="bench-teach-") as tmp:
-        data_dir = Path(tmp) / "data"
-        study = load_study(TEACH_TOML)
-        write_placeholder_media(study, data_dir / "media")
-        write_placeholder_atlas(study, data_dir / "media")
-        env = {"DATA_DIR": str(data_dir), "ADMIN_TOKEN": "bench-admin-token-0123456789", "ENVIRONMENT": "development",
-               "STUDY_FILE": str(TEACH_TOML), "DATABASE_URL": "", "MEDIA_DIR": "", "ONE_SESSION_PER_WORKER": ""}
-        with LiveServer(Path(tmp) / "server.log", env) as server:
-            rss0, cpu0 = server_rss_kb(server), server.cpu_seconds()
-            t0 = time.perf_counter()
-            latencies, times, ends = asyncio.run(crowd(server.url, args.concurrency, args.think, args.seed))
-            elapsed = time.perf_counter() - t0
-            cpu = server.cpu_seconds() - cpu0
-            rss1 = server_rss_kb(server)
-    load = os.getloadavg()[0]
-    steady_end = min(ends)
-    steady = [lat for lat, t in zip(latencies, times) if t <= steady_end]
+    run = serve_crowd(TEACH_TOML, "bench-teach-", lambda url: crowd(url, args.concurrency, args.think, args.seed))
+    latencies, times, ends = run.outcome
     n = len(latencies)
     print(f"teach bench: {args.concurrency} sessions x {n // args.concurrency} answers, think {args.think} s, "
           f"one server process, SQLite")
-    print(f"  all    ({n} answers, {n / elapsed:.0f}/s over {elapsed:.1f} s): {percentiles(latencies)}")
-    print(f"  steady ({len(steady)} answers while all {args.concurrency} were active): {percentiles(steady)}")
-    print(f"  server CPU per answer {1000 * cpu / n:.2f} ms; server RSS {rss0 / 1024:.0f} -> {rss1 / 1024:.0f} MiB "
-          f"({(rss1 - rss0) / args.concurrency:.0f} KiB per session); load average (1 min) {load:.1f}")
+    print_answers(run, latencies, times, ends, args.concurrency)
+    print(server_line(run, n, "answer", per_session=args.concurrency))
     if not args.no_memory:
         per = memory_per_session(args.concurrency)
         print(f"  memory per learner in memory (tracemalloc, mid-session): {per / 1024:.1f} KiB")
