@@ -3,8 +3,13 @@ the plain reference (the steppers of pipeline.learners in a loop), the batched e
 either kernel, and live teaching (the same steppers driven one answer at a time).
 
 The paths and the learners are parametrized from their registries, so a learner registered
-in pipeline.learners.LEARNERS without agents here, or without a twin on any path, fails."""
+in pipeline.learners.LEARNERS without agents here, or without a twin on any path, fails.
 
+The reference is slow (scikit-learn's naive Bayes asked once per action and step), so each of
+its runs is computed once for the module and every path compares with that one run; the
+paths' further runs are compared with each other."""
+
+import functools
 import itertools
 
 import numpy as np
@@ -62,6 +67,13 @@ AGENTS_BY_KIND = {
 }
 AGENTS = [agent for kind in ("q", "ps", "clear") for agent in AGENTS_BY_KIND[kind]]
 
+_reference_run = functools.cache(run_reference)
+
+
+def reference_run(task, agent, episodes, seed, run=0, feedback_rate=FEEDBACK_RATE, teacher=None):
+    """:func:`pipeline.reference.run_reference`, each distinct run computed once for the module."""
+    return _reference_run(task, agent, episodes, seed, run, feedback_rate, teacher)
+
 
 @pytest.fixture(params=KERNELS)
 def kernel(request):
@@ -87,12 +99,26 @@ def teach_like_the_engine(plan: TeachPlan, seed: int, feedback_rate: float = FEE
 
 
 def assert_teach_same(task, agents, runs, episodes, feedback_rate, teacher=None):
-    """The teach path: a session's learner is run 0 of its seed, so the runs are seeds SEED, SEED + 1, ..."""
-    for agent in agents:
-        for run in range(runs):
-            reference = run_reference(task, agent, episodes, SEED + run, 0, feedback_rate=feedback_rate, teacher=teacher)
-            assert np.all(np.isfinite(reference.returns))
+    """The teach path: a session's learner is run 0 of its seed, so the runs are seeds SEED, SEED + 1, ...
+
+    Run 0 of SEED is the reference's own (the one the engine paths compare with); each later
+    seed's session equals the compiled engine's run 0 of that seed, which the engine paths hold
+    to the reference."""
+    for run in range(runs):
+        engine = None if run == 0 else run_batch(task, agents, 1, episodes, SEED + run, feedback_rate=feedback_rate,
+                                                 kernel=KERNELS[0], teacher=teacher)
+        for i, agent in enumerate(agents):
             learner = teach_like_the_engine(TeachPlan(task, agent, episodes, 0), SEED + run, feedback_rate, teacher)
+            if engine is not None:
+                np.testing.assert_array_equal(learner.returns_, engine.returns[i, 0], err_msg=f"{agent} run {run}")
+                if agent.kind == "clear":
+                    model = engine.classifiers[i]
+                    np.testing.assert_array_equal(learner.model_.trained_, model.trained_[:1])
+                    np.testing.assert_array_equal(learner.model_.class_count_[0], model.class_count_[0])
+                    np.testing.assert_array_equal(learner.model_.feature_count_[0], model.feature_count_[0])
+                continue
+            reference = reference_run(task, agent, episodes, SEED, 0, feedback_rate, teacher)
+            assert np.all(np.isfinite(reference.returns))
             np.testing.assert_array_equal(learner.returns_, reference.returns, err_msg=f"{agent} run {run}")
             if reference.classifier is not None:
                 np.testing.assert_array_equal(learner.model_.class_count_[0], reference.classifier.class_count_)
@@ -109,7 +135,7 @@ def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8, *
     batch = run_batch(task, agents, runs, episodes, SEED, feedback_rate=feedback_rate, kernel=path, teacher=teacher)
     for i, agent in enumerate(agents):
         for run in range(runs):
-            reference = run_reference(task, agent, episodes, SEED, run, feedback_rate=feedback_rate, teacher=teacher)
+            reference = reference_run(task, agent, episodes, SEED, run, feedback_rate, teacher)
             assert np.all(np.isfinite(reference.returns))
             np.testing.assert_array_equal(batch.returns[i, run], reference.returns, err_msg=f"{agent} run {run}")
             assert batch.feedback_given[i, run] == reference.feedback_given
@@ -202,8 +228,9 @@ def test_off_grid_slide_matches_the_reference(path):
     slide = ReachTask(grid=5, distractor=(0, 4), off_grid="slide")
     assert_same(slide, agents, path=path)
     stay = ReachTask(grid=5, distractor=(0, 4))
-    assert not all(np.array_equal(run_reference(slide, agent, EPISODES, SEED).returns,
-                                  run_reference(stay, agent, EPISODES, SEED).returns) for agent in agents)
+    assert not all(np.array_equal(reference_run(slide, agent, EPISODES, SEED).returns,
+                                  reference_run(stay, agent, EPISODES, SEED).returns)
+                   for agent in agents)
 
 
 def test_curves_differ_between_algorithms(kernel):
@@ -243,7 +270,7 @@ def test_fallback_when_feedback_rules_out_every_action(path):
     # C = 0 gives Pr_c = 0 to both there and the policy falls back to Boltzmann.
     task = ReachTask(grid=4, actions=(0, 1), distractor=(0, 3))
     assert_same(task, [AgentSpec("ps", C=0.0), AgentSpec("ps", C=1.0)], runs=2, episodes=20, path=path)
-    assert np.all(np.isfinite(run_reference(task, AgentSpec("ps", C=0.0), 20, SEED).returns))
+    assert np.all(np.isfinite(reference_run(task, AgentSpec("ps", C=0.0), 20, SEED).returns))
 
 
 def test_extreme_trust_tiny_grids_and_constant_feedback(path):
