@@ -5,6 +5,7 @@
     .venv/bin/python bench/simulate.py --part ratio
     .venv/bin/python bench/simulate.py --part big
     .venv/bin/python bench/simulate.py --part passes
+    .venv/bin/python bench/simulate.py --part filters
 
 - sweep: the full default sweep (6 placements × 7 algorithms × 100 runs × 750
   episodes, 15×15) through pipeline.experiment.run_sweep: wall time,
@@ -20,6 +21,12 @@
 - passes: the compiled kernel's time per agent-step for 100 runs of the same
   configuration (300 episodes) with passes of 5, 10, 20, 50 and 100 runs
   (pipeline.engine.PASS_TABLE_BYTES set to match), best of --repeats.
+- filters: the compiled kernel's time per agent-step of one CLEAR learner, 100 runs × 300
+  episodes on 15×15 (distractor (0,0)), for each filter of pipeline.filters.FILTERS at its
+  defaults, best of --repeats, the filters in turn, in CPU time (the kernel is one thread). Also runs against a ``pipeline`` from
+  before the filters (``PYTHONPATH=DIR``, ``DIR`` a ``git archive`` of an older commit): it
+  then times the paper's CLEAR alone, the figure to hold the default path to. Last, the
+  paper's seven learners in one batch (the default sweep's engine call).
 - big: peak RSS of a 50×50 sweep of 100 runs (all six placements × seven
   learners, few episodes: memory is set by the state tables, not the length).
 """
@@ -116,9 +123,42 @@ def _passes(repeats: int, episodes: int = 300) -> None:
         print(f"  {size:>3} runs a pass  {best[size] * 1e6:.3f} us per agent-step")
 
 
+def _filters(repeats: int, runs: int = 100, episodes: int = 300) -> None:
+    import dataclasses
+
+    from pipeline.clear import CLEARConfig
+    from pipeline.engine import AgentSpec, run_batch
+    from pipeline.task import ReachTask
+
+    try:
+        from pipeline.filters import FILTERS
+        names = list(FILTERS)
+    except ImportError:  # a pipeline from before the filters: its one rule is the paper's
+        names = ["clear"]
+    task = ReachTask(grid=15, distractor=(0, 0))
+    specs = {name: AgentSpec("clear", clear=CLEARConfig(filter=name) if "filter" in {f.name for f in dataclasses.fields(
+        CLEARConfig)} else CLEARConfig()) for name in names}
+    from pipeline.teacher import static_p_star
+
+    # the default sweep's batch: the paper's seven learners, CLEAR with its default filter
+    paper = [AgentSpec("q"), AgentSpec("clear")] + [AgentSpec("ps", C=c) for c in (0.1, 0.25, 0.75, 0.9, static_p_star(task))]
+    batches = {**{name: [spec] for name, spec in specs.items()}, "paper's 7": paper}
+    run_batch(task, [specs[names[0]]], runs=1, episodes=1, seed=0)  # compile or load the kernel first
+    best = {name: float("inf") for name in batches}
+    for _ in range(repeats):  # the filters in turn, so that each sees the same machine
+        for name, agents in batches.items():
+            start = time.process_time()  # CPU time: one thread, and steadier than wall on a shared machine
+            run_batch(task, agents, runs=runs, episodes=episodes, seed=0)
+            best[name] = min(best[name], (time.process_time() - start) / (len(agents) * runs * episodes * 2 * task.grid))
+    print(f"filters: one CLEAR learner, 15x15, {runs} runs x {episodes} episodes in one call, compiled kernel, "
+          f"best of {repeats}, CPU time")
+    for name in batches:
+        print(f"  {name:<12} {best[name] * 1e9:.0f} ns CPU per agent-step ({best[name] / best[names[0]]:.2f}x {names[0]})")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--part", choices=("all", "sweep", "ratio", "big", "passes"), default="all")
+    parser.add_argument("--part", choices=("all", "sweep", "ratio", "big", "passes", "filters"), default="all")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes for the sweeps (default 2)")
     parser.add_argument("--runs", type=int, default=100)
     parser.add_argument("--episodes", type=int, default=750, help="episodes of the full sweep (default 750)")
@@ -138,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         _sweep(15, args.runs, args.episodes, args.jobs, "full sweep")
     elif args.part == "ratio":
         _ratio(args.ratio_episodes, args.runs, args.repeats)
+    elif args.part == "filters":
+        _filters(args.repeats)
     elif args.part == "passes":
         _passes(args.repeats)
     else:

@@ -26,12 +26,14 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
-def dask_command() -> str:
-    """The ``dask`` command of this interpreter's environment (ValueError if Dask is not installed)."""
-    beside = Path(sys.executable).with_name("dask")
-    found = str(beside) if beside.exists() else shutil.which("dask")
+def cluster_command(name: str) -> str:
+    """The ``dask`` or ``ray`` command (``name``) of this interpreter's environment (ValueError,
+    with the extra to install, if it is not installed)."""
+    beside = Path(sys.executable).with_name(name)
+    found = str(beside) if beside.exists() else shutil.which(name)
     if found is None:
-        raise ValueError("a Dask cluster needs Dask: pip install 'clear-study[dask]'")
+        title = name.capitalize()
+        raise ValueError(f"a {title} cluster needs {title}: pip install 'clear-study[{name}]'")
     return found
 
 
@@ -46,7 +48,7 @@ def dask_cluster(workers: int = 1, threads: int = 1, timeout: float = 120.0) -> 
     """
     from distributed import Client
 
-    dask = dask_command()
+    dask = cluster_command("dask")
     processes: list[subprocess.Popen[bytes]] = []
     with tempfile.TemporaryDirectory(prefix="clear-dask-") as directory:
         scheduler_file = str(Path(directory) / "scheduler.json")
@@ -81,15 +83,6 @@ def dask_cluster(workers: int = 1, threads: int = 1, timeout: float = 120.0) -> 
 #: The token of the Ray clusters this process starts: one per process, since Ray reads it once
 #: and keeps it for every later connection.
 _RAY_TOKEN = secrets.token_hex(16)
-
-
-def ray_command() -> str:
-    """The ``ray`` command of this interpreter's environment (ValueError if Ray is not installed)."""
-    beside = Path(sys.executable).with_name("ray")
-    found = str(beside) if beside.exists() else shutil.which("ray")
-    if found is None:
-        raise ValueError("a Ray cluster needs Ray: pip install 'clear-study[ray]'")
-    return found
 
 
 def _free_port() -> int:
@@ -133,7 +126,7 @@ def ray_cluster(workers: int = 1, cpus: int = 1, timeout: float = 120.0) -> Iter
     """
     import ray
 
-    command = ray_command()
+    command = cluster_command("ray")
     port = _free_port()
     address = f"127.0.0.1:{port}"
     saved = {name: os.environ.get(name) for name in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_USAGE_STATS_ENABLED")}
