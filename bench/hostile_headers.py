@@ -6,7 +6,9 @@ in their own processes, pacing their labels to offer ``--offered`` labels/s toge
 Alongside them, ``--hostile`` connections (threads of this process) each send a request
 line and then one header without end, in 64 KiB pieces as fast as the server takes them
 (or paced to ``--hostile-mbit``); when the server answers 431 or closes, the hostile client
-connects again at once and starts over. Before the request size bound (#21) one such
+connects again at once and starts over. With ``--burst BYTES`` each connection sends one header
+of that size in one write instead, reads the answer and closes: the server's cost per refused
+connection, which no buffer bound changes. Before the request size bound (#21) one such
 connection sending 60 MiB raised a polling participant's worst latency to 2.4 s, and four
 raised the label p99 from 7 to 203 ms.
 
@@ -31,6 +33,7 @@ attacker's CPU alone, without any connection to the server.
     .venv/bin/python -m bench.hostile_headers                     # 0, 1 and 4 hostile connections
     .venv/bin/python -m bench.hostile_headers --hostile 1 1 1 --control
     .venv/bin/python -m bench.hostile_headers --hostile 1 --hostile-mbit 1000   # one 1 Gbit/s link
+    .venv/bin/python -m bench.hostile_headers --hostile 1 --burst 17408         # 17 KiB, answer, again
 """
 
 from __future__ import annotations
@@ -66,6 +69,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="hostile connections of each run after the baseline (default 1 4)")
     parser.add_argument("--hostile-mbit", type=float, default=0.0,
                         help="pace each hostile client to this many Mbit/s (default 0: as fast as loopback takes it)")
+    parser.add_argument("--burst", type=int, default=0, metavar="BYTES",
+                        help="instead of streaming, each hostile connection sends one header of BYTES in one write, "
+                             "reads the answer and closes (default 0: stream)")
     parser.add_argument("--control", action="store_true",
                         help="after each hostile run, a run with a busy loop of the attacker's CPU instead")
     parser.add_argument("--seed", type=int, default=0)
@@ -78,14 +84,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 class HostileClient(threading.Thread):
     """One connection at a time that streams an endless header; reconnects when the server ends it.
 
-    ``bytes_per_s``: the client's link (0: unpaced). ``cpu_s``: the thread's CPU time once it has stopped.
+    ``bytes_per_s``: the client's link (0: unpaced). ``burst``: send one header of this many bytes, read
+    the answer and close, instead of streaming (0: stream). ``cpu_s``: the thread's CPU time once it has stopped.
     """
 
-    def __init__(self, port: int, stop: threading.Event, bytes_per_s: float = 0.0) -> None:
+    def __init__(self, port: int, stop: threading.Event, bytes_per_s: float = 0.0, burst: int = 0) -> None:
         super().__init__(daemon=True)
         self.port = port
         self.stop = stop
         self.bytes_per_s = bytes_per_s
+        self.burst = burst
         self.connections = 0
         self.bytes_sent = 0
         self.most_per_connection = 0
@@ -103,7 +111,12 @@ class HostileClient(threading.Thread):
             sent = 0
             try:
                 s.sendall(b"GET /api/study HTTP/1.1\r\nHost: x\r\nX-Hostile: ")
-                while not self.stop.is_set():
+                if self.burst:
+                    s.sendall(b"a" * self.burst)
+                    sent = self.burst
+                    while s.recv(65536):  # the 431, then the close
+                        pass
+                while not self.burst and not self.stop.is_set():
                     if self.bytes_per_s:
                         link_free_at = max(link_free_at, time.perf_counter() - 0.01) + len(PIECE) / self.bytes_per_s
                         time.sleep(max(0.0, link_free_at - time.perf_counter()))
@@ -141,7 +154,7 @@ def run_once(server: LiveServer, args: argparse.Namespace, hostile: int, seed: i
              burn_cores: float = 0.0) -> dict:
     """One measurement: the participants beside ``hostile`` hostile clients, or beside a busy loop of ``burn_cores``."""
     stop = threading.Event()
-    clients = [HostileClient(server.port, stop, args.hostile_mbit * 1e6 / 8) for _ in range(hostile)]
+    clients = [HostileClient(server.port, stop, args.hostile_mbit * 1e6 / 8, args.burst) for _ in range(hostile)]
     burners = []
     if burn_cores > 0:
         n = int(burn_cores) + 1
@@ -181,6 +194,8 @@ def print_row(r: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     pace = f"{args.hostile_mbit:g} Mbit/s each" if args.hostile_mbit else "unpaced"
+    if args.burst:
+        pace += f", each connection one {args.burst}-byte header and its answer"
     print(f"# bench/hostile_headers.py  {args.concurrency} paced participants offering {args.offered:.0f} labels/s, "
           f"rounds {args.rounds}; hostile clients {pace}; target label p99 <= {TARGET_P99_MS:.0f} ms; "
           f"load average at start {os.getloadavg()[0]:.1f}")

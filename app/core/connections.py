@@ -121,7 +121,9 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
             transport.abort()  # refused before any work: the client sees a reset and may retry
             return
         self._socket = transport.get_extra_info("socket")
-        self._accepted_rcvbuf = self._socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) if self._socket else 0
+        self._accepted_rcvbuf = 0  # not known: then the buffer is left as the kernel made it
+        with suppress(OSError, AttributeError):  # AttributeError: a transport without a socket
+            self._accepted_rcvbuf = self._socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         self._set_rcvbuf(limits.max_header_bytes)
         self._arm("headers", limits.header_timeout_s)
 
@@ -172,8 +174,8 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
         super().on_message_complete()
 
     def _set_rcvbuf(self, size: int) -> None:
-        """The socket's receive buffer (``size`` bytes asked; the kernel doubles it), if it still has one."""
-        if self._socket is not None and size > 0:
+        """The socket's receive buffer (``size`` bytes asked; the kernel doubles it), when its size at accept is known."""
+        if self._accepted_rcvbuf:
             with suppress(OSError):  # a client that reset the connection first: nothing left to bound
                 self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
 
