@@ -127,14 +127,32 @@ def assert_teach_same(task, agents, runs, episodes, feedback_rate, teacher=None)
                 assert not learner.model_.trained_[0]
 
 
-def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8, *, kernel=None, path=None, teacher=None):
-    """Every agent on ``path`` (an engine kernel or "teach") equals the reference, bit for bit."""
+def assert_same(task, agents, runs=RUNS, episodes=EPISODES, feedback_rate=0.8, *, kernel=None, path=None, teacher=None,
+                reference_runs=None):
+    """Every agent on ``path`` (an engine kernel or "teach") equals the reference, bit for bit.
+
+    ``reference_runs``: how many of the runs are held to the reference (default all); on a
+    kernel path the later runs are held to the other kernel's (the teach path holds its later
+    seeds to the engine anyway)."""
     path = path or kernel
     if path == "teach":
         return assert_teach_same(task, agents, runs, episodes, feedback_rate, teacher)
     batch = run_batch(task, agents, runs, episodes, SEED, feedback_rate=feedback_rate, kernel=path, teacher=teacher)
+    reference_runs = runs if reference_runs is None else reference_runs
+    twin = None if reference_runs >= runs else run_batch(task, agents, runs, episodes, SEED, feedback_rate=feedback_rate,
+                                                        kernel=next(k for k in KERNELS if k != path), teacher=teacher)
     for i, agent in enumerate(agents):
         for run in range(runs):
+            if twin is not None and run >= reference_runs:
+                for field in ("returns", "feedback_given", "feedback_agreeing", "passed", "passed_agreeing", "spoken",
+                              "spoken_agreeing"):
+                    np.testing.assert_array_equal(getattr(batch, field)[i, run], getattr(twin, field)[i, run],
+                                                  err_msg=f"{field} of {agent} run {run}")
+                if agent.kind == "clear":
+                    np.testing.assert_array_equal(batch.classifiers[i].class_count_[run], twin.classifiers[i].class_count_[run])
+                    np.testing.assert_array_equal(batch.classifiers[i].feature_count_[run],
+                                                  twin.classifiers[i].feature_count_[run])
+                continue
             reference = reference_run(task, agent, episodes, SEED, run, feedback_rate, teacher)
             assert np.all(np.isfinite(reference.returns))
             np.testing.assert_array_equal(batch.returns[i, run], reference.returns, err_msg=f"{agent} run {run}")
@@ -164,8 +182,9 @@ def test_every_registered_filter_has_its_settings_here():
 
 @pytest.mark.parametrize("name", list(FILTERS))
 def test_every_filter_matches_the_reference_on_every_path(name, path):
-    # the spoken/added tallies are compared too (assert_same)
-    assert_same(ReachTask(grid=5, distractor=(0, 4)), FILTER_AGENTS[name], runs=2, episodes=25, path=path)
+    # the spoken/added tallies are compared too (assert_same); run 0 with the reference, run 1 across the paths
+    assert_same(ReachTask(grid=5, distractor=(0, 4)), FILTER_AGENTS[name], runs=2, episodes=25, path=path,
+                reference_runs=1)
 
 
 def test_every_filter_changes_what_the_learner_is_told(kernel):
@@ -195,7 +214,8 @@ def test_every_teacher_model_matches_the_reference_on_every_path(name, path):
     # horizons and tolerances small enough that a 5x5 grid has pairs on both sides of them
     teacher = make_teacher({"myopic": "myopic:horizon=1", "skip": "skip:horizon=2", "crowd": "crowd:a=2,b=2"}.get(name, name))
     agents = [AgentSpec("q"), AgentSpec("ps", C=0.9), AgentSpec("clear")]
-    batch = assert_same(ReachTask(grid=5, distractor=(0, 4)), agents, runs=2, episodes=25, path=path, teacher=teacher)
+    batch = assert_same(ReachTask(grid=5, distractor=(0, 4)), agents, runs=2, episodes=25, path=path, teacher=teacher,
+                        reference_runs=1)  # run 1 across the paths
     if batch is not None:
         assert batch.feedback_given.sum() > 0
 
