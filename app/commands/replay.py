@@ -40,6 +40,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--study-id", metavar="ID",
                         help="with --db: only this study's labels (its TOML's id), when several share the database")
+    from pipeline.filters import DEFAULT_FILTER, FILTERS
+
+    parser.add_argument("--filter", default=None, choices=list(FILTERS),
+                        help="the feedback filter the labels pass through, at the classifiers' trust C (default: "
+                        f"the one the classifiers were pretrained under, {DEFAULT_FILTER} for the paper's; "
+                        "see pipeline.filters)")
+    parser.add_argument("--filter-param", action="append", default=[], metavar="NAME=VALUE",
+                        help="a parameter of the filter, e.g. threshold=0.95 for clear-gated (repeatable)")
     parser.add_argument(
         "--jobs", type=int, default=None, metavar="N",
         help="worker processes for the crowd-kit refits (default: the cores this process may use, "
@@ -60,7 +68,13 @@ def rows_from_database(url: str, include_debug: bool, abandon_minutes: int = 30,
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.commands.simulate import filter_params_from
+    from pipeline.filters import make_filter
     from pipeline.replay.inputs import read_label_file
+
+    filter_params = filter_params_from(args.filter_param)
+    if args.filter is not None:
+        make_filter(args.filter, filter_params)  # a bad parameter is refused before anything is read
 
     if args.db is not None:
         rows = rows_from_database(args.db, args.include_debug, study_id=args.study_id)
@@ -94,6 +108,8 @@ def run(args: argparse.Namespace) -> int:
             ground_truth=args.ground_truth,
             crowd_resamples=args.crowd_bootstrap,
             jobs=jobs,
+            filter_name=args.filter,
+            filter_params=filter_params,
         )
     finally:
         if jobs > 1:  # the crowd-kit refits ran in loky workers: none outlives the command

@@ -96,6 +96,20 @@ def add_clear_options(parser: argparse.ArgumentParser, held: bool = False) -> No
         )
 
 
+def filter_params_from(items: list[str]) -> dict[str, float]:
+    """The ``--filter-param NAME=VALUE`` items as ``{name: value}``; ValueError (one line) on a malformed one."""
+    params = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            params[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ValueError(f"--filter-param: expected NAME=NUMBER, got {item!r}")
+    return params
+
+
 def clear_config_from(args: argparse.Namespace):
     """The CLEARConfig chosen by the --clear-* options."""
     from pipeline.clear import CLEAR_OPTIONS, CLEARConfig
@@ -103,16 +117,7 @@ def clear_config_from(args: argparse.Namespace):
 
     options = {name: getattr(args, f"clear_{name}") for name in CLEAR_OPTIONS}
     if getattr(args, "filter", None) is not None:
-        params = {}
-        for item in args.filter_param:
-            name, sep, value = item.partition("=")
-            try:
-                params[name.strip()] = float(value)
-            except ValueError:
-                sep = ""
-            if not sep:
-                raise ValueError(f"--filter-param: expected NAME=NUMBER, got {item!r}")
-        options.update(filter=args.filter, filter_params=params)
+        options.update(filter=args.filter, filter_params=filter_params_from(args.filter_param))
     config = CLEARConfig(**options)
     check_config(config)
     return config

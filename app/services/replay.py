@@ -44,6 +44,8 @@ def replay_to_directory(
     ground_truth: str = "manhattan",
     crowd_resamples: int | None = None,
     jobs: int = 1,
+    filter_name: str | None = None,
+    filter_params: dict[str, float] | None = None,
 ) -> dict:
     """Load the classifiers, select the labels, replay them and write the outputs; returns replay.json's dict.
 
@@ -52,9 +54,15 @@ def replay_to_directory(
     ``crowd_resamples`` the participant-bootstrap resamples of the crowd-kit baselines
     (None: :data:`pipeline.baselines.CROWD_RESAMPLES`), refitted in ``jobs`` worker
     processes (the outputs do not depend on it). CLEAR's reading is the one the
-    classifiers were pretrained under, recorded in replay.json's ``config.clear``.
+    classifiers were pretrained under, recorded in replay.json's ``config.clear``. The labels pass
+    through the reading's filter (the paper's rule unless the classifiers were pretrained under another),
+    at its trust C; ``filter_name`` and ``filter_params`` (:data:`pipeline.filters.FILTERS`) replace it.
+    A filter other than the paper's is recorded in ``config.filter`` and ``config.clear``, and
+    :func:`pipeline.filters.check_config` refuses one the reading cannot run (one line).
     """
     from pipeline.baselines import CROWD_RESAMPLES, MACE_RESTARTS
+    from pipeline.clear import CLEARConfig
+    from pipeline.filters import DEFAULT_FILTER, filter_of
     from pipeline.outputs import package_versions
     from pipeline.pretrain import load_classifiers
     from pipeline.replay.inputs import rows_digest, select_labels
@@ -80,9 +88,17 @@ def replay_to_directory(
         source=inputs.get("labels_file", "labels"),
     )
     clear_reading = loaded.manifest["config"].get("clear") or {}
+    if filter_name is not None or filter_params:
+        # the filter the labels pass through instead of the one the classifiers were pretrained under
+        clear_reading = CLEARConfig(**{**clear_reading, "filter": filter_name or clear_reading.get("filter", DEFAULT_FILTER),
+                                       "filter_params": dict(filter_params or {})}).to_dict()
+    filter_ = filter_of(CLEARConfig(**clear_reading))
+    if filter_.name == DEFAULT_FILTER and not clear_reading.get("filter_params"):
+        filter_ = None  # the paper's rule, by its own code path (replay_counts' default)
     report = replay_report(loaded.classifiers, labels, loaded.study, loaded.grid, loaded.features, seed, n_resamples,
                            ground_truth=ground_truth, crowd_resamples=crowd_resamples,
-                           prediction=clear_reading.get("prediction", "argmax"), jobs=jobs)
+                           prediction=clear_reading.get("prediction", "argmax"), jobs=jobs, filter_=filter_,
+                           trust=float(clear_reading.get("C", 0.8)))
     inputs = {
         **inputs,
         "rows": len(rows),
@@ -101,6 +117,7 @@ def replay_to_directory(
         "confidence": 0.95,
         "ground_truth": ground_truth,
         "clear": clear_reading,
+        **({"filter": {"name": filter_.name, "params": filter_.params}} if filter_ is not None else {}),
         "include_debug": include_debug,
         "include_incomplete": include_incomplete,
         "exclude_synthetic": exclude_synthetic,

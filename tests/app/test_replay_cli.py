@@ -107,6 +107,28 @@ def test_bad_ground_truth_and_crowd_bootstrap(classifiers_dir, labels_csv, tmp_p
     one_line_error(capsys, base + ["--jobs", "0"], "--jobs must be at least 1")
 
 
+def test_replay_filter_is_recorded_and_bad_filters_are_one_line_errors(classifiers_dir, labels_csv, tmp_path, capsys):
+    base = ["replay", "--classifiers", str(classifiers_dir), "--labels", str(labels_csv), "--crowd-bootstrap", "0",
+            "--jobs", "1"]
+    out = tmp_path / "gated"
+    assert main(base + ["--out", str(out), "--filter", "clear-gated", "--filter-param", "threshold=0.9"]) == 0
+    report = json.loads((out / "replay.json").read_text())
+    assert report["config"]["filter"] == {"name": "clear-gated", "params": {"threshold": 0.9, "temperature": 1.0}}
+    assert report["config"]["clear"]["filter"] == "clear-gated"
+    assert report["config"]["clear"]["filter_params"] == {"threshold": 0.9}
+    assert "filter `clear-gated` (threshold = 0.9, temperature = 1.0" in (out / "replay.md").read_text()
+    assert main(base + ["--out", str(tmp_path / "paper")]) == 0  # the paper's rule: no filter in the files
+    paper = json.loads((tmp_path / "paper" / "replay.json").read_text())
+    assert "filter" not in paper["config"] and "filter" not in paper["config"]["clear"]
+    assert "The labels pass through the filter" not in (tmp_path / "paper" / "replay.md").read_text()
+    assert paper["accuracy_after"] != report["accuracy_after"] or paper["counts"] != report["counts"]
+    bad = base + ["--out", str(tmp_path / "bad")]
+    one_line_error(capsys, bad + ["--filter", "vote"], "invalid choice: 'vote'")
+    one_line_error(capsys, bad + ["--filter", "clear-gated", "--filter-param", "gate=0.9"], "has no parameter gate")
+    one_line_error(capsys, bad + ["--filter", "clear-gated", "--filter-param", "threshold"], "expected NAME=NUMBER")
+    assert not (tmp_path / "bad").exists()
+
+
 def test_missing_classifiers_dir(labels_csv, tmp_path, capsys):
     one_line_error(capsys, ["replay", "--classifiers", str(tmp_path / "none"), "--labels", str(labels_csv),
                             "--out", str(tmp_path / "o")], "classifiers directory not found")
