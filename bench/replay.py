@@ -34,7 +34,7 @@ import numpy as np
 
 
 from pipeline.baselines import CROWD_KIT_FAILURES, CROWD_RESAMPLES, crowd_kit_answers, default_jobs, vote_table
-from pipeline.crowd import draw_crowd
+from pipeline.crowd import crowd_export_rows, draw_crowd
 from pipeline.pretrain import PretrainConfig, load_classifiers, pretrain, write_pretrained
 from pipeline.replay.decisions import replay_decisions
 from pipeline.replay.inputs import select_labels
@@ -65,18 +65,7 @@ class Clock:
 
 def crowd_rows(study, participants: int, seed: int) -> list[dict]:
     """Label-export rows (contract B) of a synthetic crowd, one per participant × labelled action."""
-    crowd = draw_crowd(study, participants, 0.575, seed)
-    actions = study.labelled_actions()
-    rows = []
-    for i in range(participants):
-        for j, la in enumerate(actions):
-            rows.append({
-                "participant": f"synthetic-{i:05d}", "platform": "synthetic", "status": "completed",
-                "synthetic": True, "debug": False, "clip": la.clip, "step": la.step, "state_x": la.state[0],
-                "state_y": la.state[1], "action": la.action, "label": "good" if crowd.good[i, j] else "bad",
-                "oracle_good": la.oracle_good,
-            })  # fmt: skip
-    return rows
+    return crowd_export_rows(study, draw_crowd(study, participants, 0.575, seed))
 
 
 def main() -> int:

@@ -53,6 +53,7 @@ BASELINE_NAMES: dict[str, str] = {
     "majority": "majority vote per labelled action",
     "dawid_skene": "Dawid-Skene (crowd-kit)",
     "mace": "MACE (crowd-kit)",
+    "glad": "GLAD (crowd-kit)",
     "clear": "CLEAR (kept or inverted feedback)",
 }
 
@@ -223,11 +224,14 @@ def crowd_kit_answers(method: str, votes: np.ndarray, tasks: Sequence[str], work
                       seed: int) -> np.ndarray:
     """``(A,)`` int: crowd-kit ``method``'s answer per labelled action (+1, -1, 0 = no answer).
 
+    ``method``: ``dawid_skene``, ``mace`` or ``glad`` (the filter benchmark's fifth baseline;
+    :data:`BASELINES`, the replay's, leaves it out).
+
     The model is fitted to the tidy table ``task, worker, label`` of the non-zero
     ``votes`` ``(P, A)``; ``tasks`` ``(A,)`` and ``workers`` ``(P,)`` name them.
     """
     import pandas as pd
-    from crowdkit.aggregation import DawidSkene
+    from crowdkit.aggregation import GLAD, DawidSkene
 
     p, a = np.nonzero(votes)
     table = pd.DataFrame({
@@ -237,9 +241,11 @@ def crowd_kit_answers(method: str, votes: np.ndarray, tasks: Sequence[str], work
     })
     if table.empty:
         return np.zeros(votes.shape[1], dtype=np.int64)
-    model: DawidSkene | MACE
+    model: DawidSkene | GLAD | MACE
     if method == "dawid_skene":
         model = DawidSkene(n_iter=100)
+    elif method == "glad":  # Whitehill et al. 2009: each worker's skill and each task's difficulty
+        model = GLAD(n_iter=100)
     else:
         model = log_space_mace()(n_restarts=MACE_RESTARTS, random_state=seed)
     with warnings.catch_warnings(), np.errstate(all="ignore"):
@@ -251,16 +257,15 @@ def crowd_kit_answers(method: str, votes: np.ndarray, tasks: Sequence[str], work
 
 
 def _resample_accuracy(method: str, votes: np.ndarray, oracle: np.ndarray, tasks: Sequence[str],
-                       workers: Sequence[str], drawn: np.ndarray, seed: int) -> float:
-    """The accuracy of ``method`` refitted on the participants ``drawn`` ``(P,)``; NaN if the fit breaks down.
-
-    A participant drawn twice is two workers.
+                       workers: Sequence[str], drawn: np.ndarray, seed: int) -> np.ndarray:
+    """The accuracy of ``method`` refitted on the participants ``drawn`` ``(P,)`` against each ``oracle``
+    ``(..., A)``: shape ``oracle.shape[:-1]``, NaN if the fit breaks down. A participant drawn twice is two workers.
     """
     names = [f"{workers[i]}#{k}" for k, i in enumerate(drawn)]
     try:
-        return float(_answer_accuracy(crowd_kit_answers(method, votes[drawn], tasks, names, seed), oracle))
+        return np.asarray(_answer_accuracy(crowd_kit_answers(method, votes[drawn], tasks, names, seed), oracle))
     except CROWD_KIT_FAILURES:
-        return float("nan")  # counts as undefined in the interval
+        return np.full(np.shape(oracle)[:-1], np.nan)  # counts as undefined in the interval
 
 
 def crowd_kit_baseline(method: str, votes: np.ndarray, oracle: np.ndarray, tasks: Sequence[str],
@@ -274,12 +279,21 @@ def crowd_kit_baseline(method: str, votes: np.ndarray, oracle: np.ndarray, tasks
     generator seeded by ``seed``, and the refits run in ``jobs`` processes: a refit is a
     function of its draw and ``seed`` alone, so the result does not depend on ``jobs``.
     """
+    return crowd_kit_baselines(method, votes, np.asarray(oracle)[None, :], tasks, workers, seed, n_resamples, jobs)[0]
+
+
+def crowd_kit_baselines(method: str, votes: np.ndarray, oracles: np.ndarray, tasks: Sequence[str],
+                        workers: Sequence[str], seed: int, n_resamples: int, jobs: int = 1) -> list[dict[str, Any]]:
+    """:func:`crowd_kit_baseline` against each row of ``oracles`` ``(G, A)`` (e.g. one per ground truth),
+    from the same fits: a fit does not depend on the ground truth, only its score does."""
+    oracles = np.asarray(oracles, dtype=bool)
     try:
         answers = crowd_kit_answers(method, votes, tasks, workers, seed)
     except CROWD_KIT_FAILURES as e:
-        return {"accuracy": None, "ci95": [None, None], "unit": "labelled actions", "answers": 0,
-                "unanswered": votes.shape[1], "resamples": n_resamples,
-                "error": f"crowd-kit could not fit this data: {type(e).__name__}: {' '.join(str(e).split())}"}
+        return [{"accuracy": None, "ci95": [None, None], "unit": "labelled actions", "answers": 0,
+                 "unanswered": votes.shape[1], "resamples": n_resamples,
+                 "error": f"crowd-kit could not fit this data: {type(e).__name__}: {' '.join(str(e).split())}"}
+                for _ in oracles]
     rng = np.random.default_rng(seed)
     draws = [rng.integers(0, votes.shape[0], size=votes.shape[0]) for _ in range(n_resamples)]
     _, pattern = np.unique(votes, axis=0, return_inverse=True)
@@ -289,25 +303,26 @@ def crowd_kit_baseline(method: str, votes: np.ndarray, oracle: np.ndarray, tasks
     for b, key in enumerate(keys):
         first.setdefault(key, b)
     fits = _parallel_map(
-        [(method, votes, oracle, tasks, workers, draws[b], seed) for b in first.values()], jobs)
+        [(method, votes, oracles, tasks, workers, draws[b], seed) for b in first.values()], jobs)
     by_key = dict(zip(first, fits))
-    return {
+    samples = np.array([by_key[key] for key in keys], dtype=np.float64).reshape(n_resamples, len(oracles))
+    return [{
         "accuracy": _none_if_nan(_answer_accuracy(answers, oracle)),
-        "ci95": _interval(np.array([by_key[key] for key in keys], dtype=np.float64)),
+        "ci95": _interval(samples[:, g]),
         "unit": "labelled actions",
         "answers": int((answers != 0).sum()),
         "unanswered": int((answers == 0).sum()),
         "resamples": n_resamples,
-    }
+    } for g, oracle in enumerate(oracles)]
 
 
-def _parallel_map(arguments: list[tuple[Any, ...]], jobs: int) -> list[float]:
+def _parallel_map(arguments: list[tuple[Any, ...]], jobs: int) -> list[np.ndarray]:
     """:func:`_resample_accuracy` of each argument tuple, in order, in ``jobs`` worker processes."""
     if jobs <= 1 or len(arguments) <= 1:
         return [_resample_accuracy(*a) for a in arguments]
     from joblib import Parallel, delayed
 
-    accuracies: list[float] = Parallel(n_jobs=min(jobs, len(arguments)), backend="loky")(
+    accuracies: list[np.ndarray] = Parallel(n_jobs=min(jobs, len(arguments)), backend="loky")(
         delayed(_resample_accuracy)(*a) for a in arguments)
     return accuracies
 

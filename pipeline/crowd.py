@@ -131,3 +131,19 @@ def draw_crowd(study: StudyDefinition, n_participants: int, accuracy: float, see
     log_ms = rng.normal(math.log(RESPONSE_MEDIAN_MS), RESPONSE_LOG_SIGMA, size=good.shape)
     response_ms = np.clip(np.rint(np.exp(log_ms)), RESPONSE_MIN_MS, RESPONSE_MAX_MS).astype(np.int64)
     return CrowdLabels(model, good, response_ms, follows_told, oracle)
+
+
+def crowd_export_rows(study: StudyDefinition, crowd: CrowdLabels) -> list[dict[str, object]]:
+    """The label-export rows (contract B) of ``crowd``'s answers, one per participant × labelled action,
+    as ``simulate-crowd`` would leave them on the server (participants ``synthetic-00000``, ...)."""
+    rows: list[dict[str, object]] = []
+    actions = study.labelled_actions()
+    for i in range(crowd.good.shape[0]):
+        for j, la in enumerate(actions):
+            rows.append({
+                "participant": f"synthetic-{i:05d}", "platform": "synthetic", "status": "completed",
+                "synthetic": True, "debug": False, "clip": la.clip, "step": la.step, "state_x": la.state[0],
+                "state_y": la.state[1], "action": la.action, "label": "good" if crowd.good[i, j] else "bad",
+                "oracle_good": la.oracle_good,
+            })  # fmt: skip
+    return rows
