@@ -9,6 +9,7 @@ directory holding a ``replay.json`` is "the latest replay".
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from app.core.outputs import latest_output_dir, new_output_dir
 
@@ -17,6 +18,9 @@ CLASSIFIERS_SUBDIR = "classifiers"
 
 #: Where replays go by default and where the admin dashboard looks for the latest one.
 REPLAY_SUBDIR = "replay"
+
+if TYPE_CHECKING:
+    from pipeline.filters import Filter
 
 
 def default_replay_dir(data_dir: Path) -> Path:
@@ -92,8 +96,8 @@ def replay_to_directory(
         # the filter the labels pass through instead of the one the classifiers were pretrained under
         clear_reading = CLEARConfig(**{**clear_reading, "filter": filter_name or clear_reading.get("filter", DEFAULT_FILTER),
                                        "filter_params": dict(filter_params or {})}).to_dict()
-    filter_ = filter_of(CLEARConfig(**clear_reading))
-    if filter_.name == DEFAULT_FILTER and not clear_reading.get("filter_params"):
+    filter_: Filter | None = filter_of(CLEARConfig(**clear_reading))
+    if filter_ is not None and filter_.name == DEFAULT_FILTER and not clear_reading.get("filter_params"):
         filter_ = None  # the paper's rule, by its own code path (replay_counts' default)
     report = replay_report(loaded.classifiers, labels, loaded.study, loaded.grid, loaded.features, seed, n_resamples,
                            ground_truth=ground_truth, crowd_resamples=crowd_resamples,

@@ -68,6 +68,12 @@ if TYPE_CHECKING:
 #: The baselines beside the filters, in table order (the replay's four and crowd-kit's GLAD).
 BASELINE_ORDER: tuple[str, ...] = ("raw", "majority", "dawid_skene", "mace", "glad")
 
+#: The benchmark's participant-bootstrap refits of each crowd-kit baseline (the replay's default is
+#: :data:`pipeline.baselines.CROWD_RESAMPLES`, 100): one GLAD fit costs about 1 s of CPU at the paper's
+#: size, so 100 refits of three methods would be most of the benchmark's replay part. Coarse intervals;
+#: the point estimates are the replay's.
+BENCH_CROWD_RESAMPLES = 20
+
 #: The default input: the paper-sized synthetic replay (docs/science/replay.md).
 SYNTHETIC_PARTICIPANTS = 10
 SYNTHETIC_ACCURACY = 0.575
@@ -314,7 +320,7 @@ def reliability_pngs(section: Mapping[str, Any]) -> dict[str, bytes]:
 
 def replay_part(study: StudyDefinition, rows: list[dict[str, Any]] | None = None, inputs: Mapping[str, Any] | None = None,
                 pretrain_config: PretrainConfig | None = None, seed: int = 0, n_resamples: int = BOOTSTRAP_RESAMPLES,
-                crowd_resamples: int = CROWD_RESAMPLES, jobs: int = 1,
+                crowd_resamples: int = BENCH_CROWD_RESAMPLES, jobs: int = 1,
                 filters: tuple[str, ...] = tuple(FILTERS)) -> tuple[dict[str, Any], dict[str, bytes]]:
     """The benchmark's replay part: ``({"replay", "label_dependence", "reliability"}, {file name: PNG})``.
 

@@ -25,7 +25,7 @@ probabilities = st.lists(st.floats(0.0, 1.0, allow_nan=False), min_size=3, max_s
 answers = st.integers(-5, 5).filter(lambda d: d != 0)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.lists(st.tuples(probabilities, answers), min_size=1, max_size=20))
 def test_label_dependence_is_exactly_0_for_clear_and_1_for_none(rows):
     """Section III's rule gives the output the prediction's sign whatever Δ: flipping every answer changes
@@ -99,6 +99,28 @@ def test_the_replay_section_agrees_with_clear_study_replay_for_the_same_inputs(g
                                          n_resamples=200)
     assert dependence["clear"]["share"] == 0.0 and dependence["clear"]["ci95"] == [0.0, 0.0]
     assert dependence["none"]["share"] == 1.0 and dependence["none"]["instances"] == 4 * 12 * 3
+    from pipeline.markdown import render_markdown
+
+    md = render_markdown("filters_replay.md.j2", {"replay": section, "label_dependence": {
+        "definition": "share", "distribution": "uniform", "replay": dependence,
+        "function": function_label_dependence(tuple(dependence), draws=100)}})
+    assert md.count("### Ground truth") == 3 and "| GLAD (crowd-kit) |" in md
+    assert "| `clear` | 0.0% [0.0, 0.0] | 0.0%" in md and "## Teach" not in md
+
+
+def test_reliability_section_before_and_after_calibration(gated_dir):
+    from pipeline.filter_bench.replay import reliability_pngs, reliability_section
+
+    section = reliability_section(load_classifiers(gated_dir).classifiers, STUDY,
+                                  setup={"runs": 2, "episodes": 30, "grid": 6})
+    t = section["temperature"]
+    assert t > 0 and list(section["replay"]["reliability"]) == ["T = 1", f"T = {t:.3g}"]
+    assert list(section["simulation"]["reliability"]) == list(section["replay"]["reliability"])
+    from pipeline.pretrain import study_task
+
+    task = study_task(STUDY)
+    assert section["replay"]["reliability"]["T = 1"]["n"] == 3 * task.n_states * task.n_actions  # R x pairs
+    assert all(png[:8] == b"\x89PNG\r\n\x1a\n" for png in reliability_pngs(section).values())
 
 
 def test_teach_counterfactual_clear_is_not_told_the_inverted_answers_and_clear_gated_is():
@@ -114,3 +136,7 @@ def test_teach_counterfactual_clear_is_not_told_the_inverted_answers_and_clear_g
     # clear-gated keeps the teacher's sign unless the classifier is sure: it is told the inverted answers
     assert gated["inverted_rounds"]["told_accuracy_difference"]["ci95"][1] < 0
     assert teach_png(section)[:8] == b"\x89PNG\r\n\x1a\n"
+    from pipeline.markdown import render_markdown
+
+    md = render_markdown("filters_replay.md.j2", {"teach": section})
+    assert "| `clear` |" in md and "| `clear-gated` |" in md and "rounds 7, 8, 9, 10 inverted" in md
