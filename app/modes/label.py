@@ -66,6 +66,10 @@ def teacher_crowd(options: CrowdOptions, study: StudyDefinition, crowd) -> str:
     """Send a teacher model's crowd (pipeline.crowd.TeacherCrowdLabels: "not sure" where it is
     silent); the summary line."""
     text = {1: "good", -1: "bad", 0: "not_sure"}
+    silent = int((crowd.answer == 0).sum())
+    if silent and not study.allow_not_sure:  # the server would refuse them; a guess would be another model
+        raise ValueError(f"simulate-crowd: teacher {crowd.teacher.name} is silent on {silent} analysed moves, and study "
+                         f"{study.id!r} does not allow \"not sure\" (set allow_not_sure = true in a copy of its TOML)")
     runs = send_labels(options, study, lambda i, j: text[int(crowd.answer[i, j])], crowd.response_ms)
     stored = sum(len(r.acknowledged) for r in runs)
     return (f"simulate-crowd: {options.participants} participants completed, {stored} labels stored by {options.url} "

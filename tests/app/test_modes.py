@@ -209,3 +209,14 @@ def test_simulate_crowd_refuses_a_bad_teacher_in_one_line(capsys, extra, says):
     assert main(["simulate-crowd", "--url", "http://127.0.0.1:1", *extra]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and says in err
+
+
+def test_a_silent_teacher_is_refused_where_the_study_does_not_allow_not_sure():
+    # the paper's study has allow_not_sure = false; refused before any request (the URL is unreachable)
+    from app.modes.crowd import CrowdOptions
+    from app.modes.label import run_crowd
+
+    options = CrowdOptions(url="http://127.0.0.1:1", participants=3, accuracy=0.575, seed=0, concurrency=1, timeout=1,
+                           teacher="skip:horizon=1")
+    with pytest.raises(ValueError, match=r"teacher skip is silent on 15 analysed moves, and study 'clear-paper-6x6' does not allow"):
+        run_crowd(options, load_study(default_study_path()))
