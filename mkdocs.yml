@@ -81,6 +81,7 @@ nav:
       - Replay (Section V-B): science/replay.md
       - Baselines: science/baselines.md
       - Feedback filters: science/filters.md
+      - The filter benchmark: science/benchmark-filters.md
   - Operations:
       - Deployment (docker compose, TLS): operations/deployment.md
       - PostgreSQL and workers: operations/postgresql.md

@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "hit-xml": "hit_xml",
     "simulate": "simulate",
     "reproduce": "reproduce",
+    "benchmark-filters": "benchmark_filters",
     "pretrain": "pretrain",
     "replay": "replay",
     "simulate-crowd": "simulate_crowd",

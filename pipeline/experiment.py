@@ -13,8 +13,9 @@ not depend on which other placements or algorithms are run.
 p*: Policy Shaping with ``C = p*`` ("ps-pstar") needs p* before its runs. It
 is :func:`pipeline.teacher.static_p_star`: the fraction of the teacher's
 verdicts that agree with the oracle aimed at the true goal, over every start
-cell × action, each equally weighted. It is known before any run and the same
-for every learner. The engine's measured p* (over the feedback actually given
+cell × action, each equally weighted (for a teacher model beyond the paper's,
+its expected share of right answers there). It is known before any run and the
+same for every learner. The engine's measured p* (over the feedback actually given
 on visited pairs) is recorded beside it.
 """
 
@@ -217,6 +218,8 @@ class _Chunk:
     first_run: int
     runs: int
     algorithms: tuple[Algorithm, ...]
+    sweep: int = 0
+    """Which of :func:`run_sweeps`' configs the chunk belongs to."""
 
 
 def placement_seed(root: int, placement: tuple[int, int]) -> int:
@@ -240,10 +243,10 @@ def make_task(config: SweepConfig, placement: tuple[int, int]) -> ReachTask:
 
 
 def sweep_p_star(config: SweepConfig, placement: tuple[int, int]) -> float:
-    """p* of a placement, known before any run: :func:`pipeline.teacher.static_p_star`."""
-    from pipeline.teacher import static_p_star
+    """p* of a placement under the sweep's teacher, known before any run: :func:`pipeline.teacher.static_p_star`."""
+    from pipeline.teacher import make_teacher, static_p_star
 
-    return static_p_star(make_task(config, placement))
+    return static_p_star(make_task(config, placement), make_teacher(config.teacher), config.feedback_rate)
 
 
 def _agent(config: SweepConfig, algorithm: Algorithm, p_star: float) -> AgentSpec:
@@ -285,21 +288,21 @@ def run_chunk(config: SweepConfig, chunk: _Chunk) -> tuple[_Chunk, np.ndarray, n
     return chunk, np.asarray(result.returns, dtype=np.float64), counts.astype(np.int64)
 
 
-def _parallel_results(config: SweepConfig, chunks: list[_Chunk], jobs: int, backend: str,
+def _parallel_results(configs: Sequence[SweepConfig], chunks: list[_Chunk], jobs: int, backend: str,
                       scheduler: str | None = None) -> Iterator[tuple[_Chunk, np.ndarray, np.ndarray]]:
-    """Results of ``run_chunk`` for every chunk, in completion order."""
+    """Results of ``run_chunk`` for every chunk (with the config it names), in completion order."""
     from joblib import Parallel, delayed, parallel_config
 
     if backend == "loky" and (jobs == 1 or len(chunks) == 1):  # one chunk: starting workers would only cost time
-        yield from (run_chunk(config, c) for c in chunks)
+        yield from (run_chunk(configs[c.sweep], c) for c in chunks)
         return
     if backend != "loky":
         with _cluster_backend(backend, jobs, scheduler):
-            yield from Parallel(return_as="generator_unordered")(delayed(run_chunk)(config, c) for c in chunks)
+            yield from Parallel(return_as="generator_unordered")(delayed(run_chunk)(configs[c.sweep], c) for c in chunks)
         return
     try:
         with parallel_config(backend="loky", n_jobs=jobs):
-            yield from Parallel(return_as="generator_unordered")(delayed(run_chunk)(config, c) for c in chunks)
+            yield from Parallel(return_as="generator_unordered")(delayed(run_chunk)(configs[c.sweep], c) for c in chunks)
     finally:
         release_workers()
 
@@ -395,24 +398,54 @@ def run_sweep(
     several CLEAR variants together; results are keyed by their names. ``scheduler``
     (with ``backend="dask"``): the address of the Dask scheduler to send the chunks to.
     """
+    (result,) = run_sweeps([config], jobs, backend, progress, on_total, algorithms, scheduler)
+    return result
+
+
+def run_sweeps(
+    configs: Sequence[SweepConfig],
+    jobs: int = 1,
+    backend: str = "loky",
+    progress: Callable[[int], None] | None = None,
+    on_total: Callable[[int], None] | None = None,
+    algorithms: Sequence[Algorithm] | None = None,
+    scheduler: str | None = None,
+) -> list[SweepResult]:
+    """Several sweeps through one pool of workers: each result is :func:`run_sweep`'s of its config.
+
+    The chunks of every sweep are sent to the workers together, so a benchmark of many
+    sweeps (teachers, say) starts its workers once and keeps both busy to the end, instead
+    of idling at each sweep's last chunk. ``algorithms`` (if given) replaces every config's.
+    """
     check_parallel(jobs, backend)
     if scheduler is not None and backend != "dask":
         raise ValueError(f"--scheduler is the address of a Dask scheduler; it needs the dask backend, not {backend}")
-    algorithms = config.parsed_algorithms if algorithms is None else tuple(algorithms)
-    if len({a.name for a in algorithms}) != len(algorithms):
-        raise ValueError("algorithm names must be unique")
-    sizes = chunk_sizes(config.runs, config.chunk_runs)
-    starts = [sum(sizes[:i]) for i in range(len(sizes))]
-    chunks = [_Chunk(p, first, n, algorithms) for p in config.placements for first, n in zip(starts, sizes)]
+    chosen = [config.parsed_algorithms if algorithms is None else tuple(algorithms) for config in configs]
+    for names in chosen:
+        if len({a.name for a in names}) != len(names):
+            raise ValueError("algorithm names must be unique")
+    chunks: list[_Chunk] = []
+    for index, (config, algs) in enumerate(zip(configs, chosen)):
+        sizes = chunk_sizes(config.runs, config.chunk_runs)
+        starts = [sum(sizes[:i]) for i in range(len(sizes))]
+        chunks += [_Chunk(p, first, n, algs, index) for p in config.placements for first, n in zip(starts, sizes)]
     if on_total is not None:
-        on_total(len(algorithms) * config.runs * config.episodes * len(config.placements))
+        on_total(sum(len(algs) * c.runs * c.episodes * len(c.placements) for c, algs in zip(configs, chosen)))
 
-    parts: dict[tuple[tuple[int, int], int], tuple[np.ndarray, np.ndarray]] = {}
-    for chunk, returns, counts in _parallel_results(config, chunks, jobs, backend, scheduler):
-        parts[(chunk.placement, chunk.first_run)] = (returns, counts)
+    parts: dict[tuple[int, tuple[int, int], int], tuple[np.ndarray, np.ndarray]] = {}
+    for chunk, returns, counts in _parallel_results(configs, chunks, jobs, backend, scheduler):
+        parts[(chunk.sweep, chunk.placement, chunk.first_run)] = (returns, counts)
         if progress is not None:
             progress(returns.size)
+    return [_sweep_result(config, algs, {key[1:]: part for key, part in parts.items() if key[0] == index})
+            for index, (config, algs) in enumerate(zip(configs, chosen))]
 
+
+def _sweep_result(config: SweepConfig, algorithms: tuple[Algorithm, ...],
+                  parts: dict[tuple[tuple[int, int], int], tuple[np.ndarray, np.ndarray]]) -> SweepResult:
+    """One sweep's result from its chunks' ``(returns, counts)`` keyed by (placement, first run)."""
+    sizes = chunk_sizes(config.runs, config.chunk_runs)
+    starts = [sum(sizes[:i]) for i in range(len(sizes))]
     returns_by_cell: dict[tuple[tuple[int, int], str], np.ndarray] = {}
     C_by_cell: dict[tuple[tuple[int, int], str], float | None] = {}
     p_star: dict[tuple[int, int], float] = {}

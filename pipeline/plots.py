@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import io
 from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pipeline.stats import mean_curve_band
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def learning_curves_png(curves: Mapping[str, np.ndarray], title: str, confidence: float = 0.95) -> bytes:
@@ -75,3 +79,20 @@ def reliability_png(diagrams: Mapping[str, dict[str, object]], title: str) -> by
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", metadata={"Software": None})
     return buffer.getvalue()
+
+
+def png_bytes(fig: Figure) -> bytes:
+    """``fig`` as PNG bytes with no software or date metadata (the same figure gives the same bytes)."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", metadata={"Software": None})
+    return buffer.getvalue()
+
+
+def new_figure(**kwargs: Any) -> Figure:
+    """A matplotlib ``Figure`` on the Agg backend (no display needed); ``kwargs`` go to ``Figure``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)

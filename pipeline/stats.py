@@ -94,11 +94,14 @@ def anova_p(groups: Sequence[np.ndarray]) -> float | None:
         return _finite_or_none(scipy.stats.f_oneway(*groups).pvalue)
 
 
-def tukey_pairs(groups: Mapping[str, np.ndarray]) -> dict[str, float | None]:
+def tukey_pairs(groups: Mapping[str, np.ndarray],
+                pairs: Sequence[tuple[str, str]] | None = None) -> dict[str, float | None]:
     """Tukey HSD p-value of every pair of named groups, as scipy.stats.tukey_hsd gives it.
 
     Keys are ``"A vs B"`` with A before B in the mapping's order; values are
-    None when the test is undefined for the data. The statistic is scipy's
+    None when the test is undefined for the data. ``pairs`` (names ``(A, B)``) asks for
+    those pairs only, keyed ``"A vs B"`` as given: the test is still over all the groups
+    (their pooled variance and number), so each p is the one of the full table. The statistic is scipy's
     (Tukey-Kramer standard error, pooled variance, ``df = N - k``), and the p-value
     is scipy's ``studentized_range.sf`` of it, evaluated on the k(k-1)/2 pairs
     only: ``tukey_hsd`` evaluates the whole k×k matrix, and each value is a
@@ -107,9 +110,12 @@ def tukey_pairs(groups: Mapping[str, np.ndarray]) -> dict[str, float | None]:
     """
     names = list(groups)
     arrays = [np.asarray(groups[n], dtype=np.float64) for n in names]
-    pairs = [(i, j) for i in range(len(names)) for j in range(i + 1, len(names))]
+    if pairs is None:
+        index = [(i, j) for i in range(len(names)) for j in range(i + 1, len(names))]
+    else:
+        index = [(names.index(a), names.index(b)) for a, b in pairs]
     if not _testable(arrays):
-        return {f"{names[i]} vs {names[j]}": None for i, j in pairs}
+        return {f"{names[i]} vs {names[j]}": None for i, j in index}
     means = np.asarray([np.mean(a) for a in arrays])
     sizes = np.asarray([a.size for a in arrays])
     variances = np.asarray([np.var(a, ddof=1) for a in arrays])
@@ -117,12 +123,12 @@ def tukey_pairs(groups: Mapping[str, np.ndarray]) -> dict[str, float | None]:
     mse = np.sum(variances * (sizes - 1)) / df
     normalize = 2 / sizes[0] if np.unique(sizes).size == 1 else 1 / sizes + 1 / sizes[None].T
     stand_err = np.broadcast_to(np.sqrt(normalize * mse / 2), (len(arrays), len(arrays)))
-    rows, cols = np.asarray(pairs, dtype=np.intp).T
+    rows, cols = np.asarray(index, dtype=np.intp).reshape(-1, 2).T
     statistic = np.abs(means[rows] - means[cols]) / stand_err[rows, cols]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         pvalues = scipy.stats.studentized_range.sf(statistic, len(arrays), df)
-    return {f"{names[i]} vs {names[j]}": _finite_or_none(p) for (i, j), p in zip(pairs, pvalues)}
+    return {f"{names[i]} vs {names[j]}": _finite_or_none(p) for (i, j), p in zip(index, pvalues)}
 
 
 def welch_p(a: np.ndarray, b: np.ndarray) -> float | None:

@@ -56,14 +56,23 @@ def true_feedback(task: ReachTask) -> np.ndarray:
     return oracle_feedback(task, task.goal_cell)
 
 
-def static_p_star(task: ReachTask) -> float:
+def static_p_star(task: ReachTask, model: TeacherModel | None = None, feedback_rate: float = FEEDBACK_RATE) -> float:
     """p* over the start cells × task actions, each pair equally weighted.
 
     The recommended C for PS-p*: it is known before running, does not depend on the
-    learner, and needs no pilot run.
+    learner, and needs no pilot run. ``model`` (default the paper's teacher) is the teacher
+    whose p* it is: the expected share of its answers that agree with the true-goal oracle,
+    each pair weighted by how often it speaks about it (a crowd at its mean accuracy,
+    :meth:`TeacherModel.mean_accuracy`); 0.5 for a teacher silent on every start pair.
     """
-    agree = teacher_feedback(task) == true_feedback(task)
-    return float(agree[task.start_states].mean())
+    if model is None or isinstance(model, PaperTeacher):
+        agree = teacher_feedback(task) == true_feedback(task)
+        return float(agree[task.start_states].mean())
+    tables = model.tables(task, feedback_rate)
+    right = tables.correct * model.mean_accuracy()  # the probability that an answer is its verdict
+    agree = np.where(tables.verdict == true_feedback(task), right, 1.0 - right)[task.start_states]
+    speak = tables.speak[task.start_states]
+    return float((speak * agree).sum() / speak.sum()) if speak.sum() > 0 else 0.5
 
 
 # --- teacher models beyond the paper's -------------------------------------------------------
@@ -137,6 +146,10 @@ class TeacherModel:
     def run_accuracy(self, seed: int, runs: np.ndarray) -> np.ndarray:
         """``(len(runs),)`` float64 the factor on ``correct`` for each run number: 1 but for a crowd."""
         return np.ones(len(runs))
+
+    def mean_accuracy(self) -> float:
+        """The expected factor on ``correct`` over runs: 1 but for a crowd."""
+        return 1.0
 
     def describe(self) -> dict[str, Any]:
         """Its name and parameters (recorded with every result)."""
@@ -283,6 +296,9 @@ class CrowdTeacher(TeacherModel):
     def tables(self, task: ReachTask, feedback_rate: float) -> TeacherTables:
         shape = (task.n_states, task.n_actions)
         return TeacherTables(true_feedback(task), np.full(shape, float(feedback_rate)), np.ones(shape))
+
+    def mean_accuracy(self) -> float:
+        return self.a / (self.a + self.b)
 
     def run_accuracy(self, seed: int, runs: np.ndarray) -> np.ndarray:
         return np.array([np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(int(r), CROWD_STREAM))).beta(

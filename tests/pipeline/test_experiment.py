@@ -20,6 +20,7 @@ from pipeline.experiment import (
     curve_key,
     parse_algorithms,
     run_sweep,
+    run_sweeps,
     summarise,
 )
 from pipeline.outputs import check_writable, load_curves, npz_bytes, write_atomic
@@ -202,6 +203,21 @@ def test_sweep_does_not_depend_on_jobs_chunks_or_the_other_cells():
         np.testing.assert_array_equal(returns, unchunked.returns[key])
     np.testing.assert_array_equal(serial.returns[((4, 3), "clear")], alone.returns[((4, 3), "clear")])
     assert serial.p_star_measured == parallel.p_star_measured
+
+
+def test_sweeps_in_one_pool_equal_separate_sweeps():
+    paper = SweepConfig(placements=((0, 0), (4, 3)), **TINY)
+    mistake = dataclasses.replace(paper, teacher="mistake:error=0.3", placements=((4, 3),))
+    together = run_sweeps([paper, mistake], jobs=1)
+    for config, result in zip((paper, mistake), together):
+        alone = run_sweep(config)
+        assert result.config == config and result.p_star == alone.p_star and result.C == alone.C
+        for key, returns in alone.returns.items():
+            np.testing.assert_array_equal(returns, result.returns[key])
+            np.testing.assert_array_equal(alone.feedback[key], result.feedback[key])
+    # PS-p*'s C is the p* of the sweep's teacher: 0.7 for a mistake teacher of error 0.3
+    assert together[1].C[((4, 3), "ps-pstar")] == pytest.approx(0.7)
+    assert together[0].C[((4, 3), "ps-pstar")] == static_p_star(ReachTask(grid=5, distractor=(4, 3)))
 
 
 def test_clear_variants_in_lockstep_equal_separate_sweeps():

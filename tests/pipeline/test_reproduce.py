@@ -136,6 +136,17 @@ def test_markdown_structure_matches_the_json(report):
     assert f"| {PAPER_TABLE1['Q'][3]:,} |" in text  # the paper's 5,780 beside ours
 
 
+
+def test_beyond_the_paper_is_the_last_section_and_links_the_filter_benchmark(report):
+    text = (report[0] / "REPRODUCTION.md").read_text()
+    head, beyond = text.split("\n## Beyond the paper\n")
+    assert "\n## " not in beyond and "[FILTERS.md](FILTERS.md)" in beyond and "benchmark-filters" in beyond
+    assert head.endswith("\n\n") and not head.endswith("\n\n\n")
+    # the committed report carries the same section, as the template renders it
+    committed = (reproduce_command.TOP_LEVEL_REPORT).read_text()
+    assert committed.split("\n## Beyond the paper\n")[1] == beyond
+
+
 def test_report_is_a_pure_function_of_its_json(report):
     # the markdown is rendered from exactly the numbers saved in reproduction.json
     saved = json.loads((report[0] / "reproduction.json").read_text())

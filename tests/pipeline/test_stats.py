@@ -168,3 +168,13 @@ def test_tukey_pairs_equals_scipys_tukey_hsd_exactly(sizes):
     names = list(groups)
     assert got == {f"{names[i]} vs {names[j]}": float(expected[i, j])
                    for i in range(len(names)) for j in range(i + 1, len(names))}
+
+
+def test_tukey_pairs_asked_for_are_those_of_the_full_table():
+    rng = np.random.default_rng(3)
+    groups = {n: rng.normal(loc=i, size=6) for i, n in enumerate(["q", "ps", "a", "b"])}
+    full = tukey_pairs(groups)
+    some = tukey_pairs(groups, [("a", "q"), ("b", "ps"), ("q", "ps")])
+    assert some == {"a vs q": full["q vs a"], "b vs ps": full["ps vs b"], "q vs ps": full["q vs ps"]}
+    assert tukey_pairs({"a": np.ones(3), "b": np.ones(3)}, [("b", "a")]) == {"b vs a": None}
+

@@ -8,7 +8,10 @@ from pipeline.teacher import (
     TEACHERS,
     BoltzmannTeacher,
     CrowdTeacher,
+    MistakeTeacher,
+    MyopicTeacher,
     PaperTeacher,
+    SkipTeacher,
     make_teacher,
     oracle_feedback,
     static_p_star,
@@ -59,6 +62,16 @@ def test_static_p_star():
     assert static_p_star(task) == agree[task.start_states].mean()
     near, far = static_p_star(ReachTask(distractor=(13, 14))), static_p_star(ReachTask(distractor=(0, 0)))
     assert 0.5 < far < near < 1.0
+
+
+def test_static_p_star_of_a_teacher_model_is_its_share_of_right_answers():
+    task = ReachTask(grid=5, distractor=(0, 0))
+    assert static_p_star(task, PaperTeacher(), 0.8) == static_p_star(task)  # the paper's p*, bit for bit
+    assert static_p_star(task, MistakeTeacher(error=0.3), 0.5) == pytest.approx(0.7)
+    assert static_p_star(task, CrowdTeacher(a=6.0, b=2.0)) == pytest.approx(0.75)
+    assert static_p_star(task, SkipTeacher(horizon=-1)) == 0.5  # silent everywhere
+    myopic = static_p_star(task, MyopicTeacher(horizon=1))
+    assert 0.5 < myopic < 1.0  # right near the goal, at chance beyond
 
 
 
