@@ -141,7 +141,7 @@ def test_beyond_the_paper_is_the_last_section_and_links_the_filter_benchmark(rep
     text = (report[0] / "REPRODUCTION.md").read_text()
     head, beyond = text.split("\n## Beyond the paper\n")
     assert "\n## " not in beyond and "[FILTERS.md](FILTERS.md)" in beyond and "benchmark-filters" in beyond
-    assert head.endswith("\n\n") and not head.endswith("\n\n\n")
+    assert head.endswith(".\n") and not head.endswith("\n\n")  # one blank line before it
     # the committed report carries the same section, as the template renders it
     committed = (reproduce_command.TOP_LEVEL_REPORT).read_text()
     assert committed.split("\n## Beyond the paper\n")[1] == beyond
