@@ -198,3 +198,19 @@ def draw_teacher_crowd(study: StudyDefinition, n_participants: int, teacher: Tea
                         for j, (s, la) in enumerate(zip(states, actions))] for i in range(n_participants)], dtype=np.int64)
     oracle = np.array([la.oracle_good for la in actions], dtype=bool)
     return TeacherCrowdLabels(teacher, answer, response_times(rng, (n_participants, len(actions))), accuracy, oracle)
+
+
+def crowd_export_rows(study: StudyDefinition, crowd: CrowdLabels) -> list[dict[str, object]]:
+    """The label-export rows (contract B) of ``crowd``'s answers, one per participant × labelled action,
+    as ``simulate-crowd`` would leave them on the server (participants ``synthetic-00000``, ...)."""
+    rows: list[dict[str, object]] = []
+    actions = study.labelled_actions()
+    for i in range(crowd.good.shape[0]):
+        for j, la in enumerate(actions):
+            rows.append({
+                "participant": f"synthetic-{i:05d}", "platform": "synthetic", "status": "completed",
+                "synthetic": True, "debug": False, "clip": la.clip, "step": la.step, "state_x": la.state[0],
+                "state_y": la.state[1], "action": la.action, "label": "good" if crowd.good[i, j] else "bad",
+                "oracle_good": la.oracle_good,
+            })  # fmt: skip
+    return rows
