@@ -39,6 +39,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"parallel worker processes (default: the cores this process may use, {default_jobs()} "
                         "here); results do not depend on it")
     parser.add_argument("--backend", default="loky", choices=("loky", "dask", "ray"), help="joblib backend (as for simulate)")
+    from pipeline.filter_bench.replay import BENCH_CROWD_RESAMPLES, CALIBRATION_SETUP
+    from pipeline.filter_bench.teach import SEEDS
+
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--labels", metavar="FILE", help="replay this label export (labels.csv or .jsonl) instead of "
+                        "the paper-sized synthetic crowd")
+    source.add_argument("--db", metavar="URL", help="replay the labels of this study database instead")
+    parser.add_argument("--teach-db", metavar="URL", help="also feed this teach study's stored sessions to each "
+                        "filter's learner (the teach report's counterfactual)")
+    parser.add_argument("--replay-runs", type=int, default=100, help="classifiers pretrained per filter (default 100)")
+    parser.add_argument("--replay-episodes", type=int, default=750, help="episodes of each pretraining (default 750)")
+    parser.add_argument("--crowd-bootstrap", type=int, default=BENCH_CROWD_RESAMPLES, metavar="N",
+                        help=f"refits of each crowd-kit baseline for its CI (default {BENCH_CROWD_RESAMPLES})")
+    parser.add_argument("--teach-seeds", type=int, default=SEEDS, help=f"seeds of the teach counterfactual (default {SEEDS})")
+    parser.add_argument("--calibration-runs", type=int, default=CALIBRATION_SETUP["runs"],
+                        help=f"runs of the calibration's simulation (default {CALIBRATION_SETUP['runs']})")
     parser.add_argument("--top-level", action="store_true",
                         help="also write the committed top-level FILTERS.md (done anyway when --out is the repository root)")
 
@@ -72,10 +88,12 @@ def command_line(args: argparse.Namespace) -> str:
     add_arguments(parser)
     defaults = parser.parse_args([])
     parts = ["clear-study benchmark-filters", f"--runs {args.runs}", f"--episodes {args.episodes}", f"--seed {args.seed}"]
-    for name in ("grid", "placements", "teachers", "accuracies", "filters"):
+    for name in ("grid", "placements", "teachers", "accuracies", "filters", "labels", "replay_runs", "replay_episodes",
+                 "crowd_bootstrap", "teach_seeds", "calibration_runs"):
         if getattr(args, name) != getattr(defaults, name):
             value = str(getattr(args, name))
-            parts.append(f"--{name} {value if value and ' ' not in value and ';' not in value else repr(value)}")
+            parts.append(f"--{name.replace('_', '-')} "
+                         f"{value if value and ' ' not in value and ';' not in value else repr(value)}")
     return " ".join(parts)
 
 
@@ -93,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
         args.jobs = default_jobs() if args.backend == "loky" else 1
     check_parallel(args.jobs, args.backend)
     config = config_from(args)
+    check_replay_arguments(args)
     out = Path(args.out)
     top_level = args.top_level or out.resolve() == TOP_LEVEL_REPORT.parent
     check_writable(out)  # before any compute
@@ -105,7 +124,8 @@ def run(args: argparse.Namespace) -> int:
         results = run_simulation(config, jobs=args.jobs, backend=args.backend, progress=progress)
     finally:
         close()
-    report = build_report(command_line(args), package_versions(), simulation_section(config, results), config.to_dict())
+    report = build_report(command_line(args), package_versions(), simulation_section(config, results), config.to_dict(),
+                          **replay_and_teach(args, config.filters))
     written = write_report(report, out, run_arrays(config, results))
     if top_level and TOP_LEVEL_REPORT != (out / "FILTERS.md").resolve():
         write_atomic(TOP_LEVEL_REPORT, render_markdown(report, figure_dir=_relative(out, TOP_LEVEL_REPORT.parent)).encode())
@@ -122,3 +142,51 @@ def _relative(out: Path, root: Path) -> str | None:
         return out.resolve().relative_to(root.resolve()).as_posix()
     except ValueError:
         return None
+
+
+def check_replay_arguments(args: argparse.Namespace) -> None:
+    """ValueError (one line) on a bad budget of the replay and teach halves, before any compute."""
+    for name, low in (("replay_runs", 1), ("replay_episodes", 2), ("crowd_bootstrap", 0), ("teach_seeds", 2),
+                      ("calibration_runs", 1)):
+        if getattr(args, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least {low}, got {getattr(args, name)}")
+
+
+def replay_and_teach(args: argparse.Namespace, filters: tuple[str, ...]) -> dict:
+    """The replay, label dependence, reliability and teach sections (pipeline.filter_bench.replay, .teach)."""
+    from pipeline.filter_bench.replay import CALIBRATION_SETUP, replay_part
+    from pipeline.filter_bench.teach import session_counterfactual, teach_section
+    from pipeline.pretrain import PretrainConfig
+    from pipeline.study import default_study_path, load_study
+
+    rows, inputs = None, None
+    if args.labels is not None:
+        from pipeline.replay.inputs import read_label_file
+
+        rows, sha256 = read_label_file(args.labels)
+        inputs = {"source": "file", "labels_file": str(args.labels), "labels_file_sha256": sha256}
+    elif args.db is not None:
+        import sqlalchemy as sa
+
+        from app.commands.replay import rows_from_database
+
+        rows = rows_from_database(args.db, include_debug=False)
+        if not rows:
+            raise ValueError("--db: the database has no labels yet")
+        inputs = {"source": "database", "database": sa.make_url(args.db).render_as_string(hide_password=True)}
+    study = load_study()
+    sections, _ = replay_part(study, rows, inputs,
+                              PretrainConfig(runs=args.replay_runs, episodes=args.replay_episodes, seed=args.seed,
+                                             ps_C=()),
+                              seed=args.seed, crowd_resamples=args.crowd_bootstrap, jobs=args.jobs,
+                              filters=tuple(filters), calibration={**CALIBRATION_SETUP, "runs": args.calibration_runs})
+    teach = teach_section(load_study(default_study_path().with_name("paper-teach.toml")), filters, args.teach_seeds,
+                          args.seed)
+    if args.teach_db is not None:
+        from app.core.db import existing_database
+        from app.services.teach import taught_sessions
+
+        with existing_database(args.teach_db, "the teach sessions") as db:
+            teach["sessions"] = session_counterfactual(taught_sessions(db, include_debug=False), seed=args.seed,
+                                                       filters=filters)
+    return {**sections, "teach": teach}

@@ -321,13 +321,15 @@ def reliability_pngs(section: Mapping[str, Any]) -> dict[str, bytes]:
 def replay_part(study: StudyDefinition, rows: list[dict[str, Any]] | None = None, inputs: Mapping[str, Any] | None = None,
                 pretrain_config: PretrainConfig | None = None, seed: int = 0, n_resamples: int = BOOTSTRAP_RESAMPLES,
                 crowd_resamples: int = BENCH_CROWD_RESAMPLES, jobs: int = 1,
-                filters: tuple[str, ...] = tuple(FILTERS)) -> tuple[dict[str, Any], dict[str, bytes]]:
+                filters: tuple[str, ...] = tuple(FILTERS),
+                calibration: Mapping[str, int] | None = None) -> tuple[dict[str, Any], dict[str, bytes]]:
     """The benchmark's replay part: ``({"replay", "label_dependence", "reliability"}, {file name: PNG})``.
 
     ``rows``: label-export rows (``--labels`` / ``--db``), default :func:`synthetic_rows` (the paper-sized
     synthetic replay); selected by the replay's default exclusion rules. ``pretrain_config`` (default the
     paper's budget, 100 runs × 750 episodes, seed 0) pretrains the classifiers of every filter
-    (:func:`pretrain_per_filter`); CLEAR's trust C and feature encoding are its.
+    (:func:`pretrain_per_filter`); CLEAR's trust C and feature encoding are its. ``calibration``: the
+    calibration simulation's setup (default :data:`CALIBRATION_SETUP`).
     """
     from pipeline.pretrain import PretrainConfig as Config
     from pipeline.replay.inputs import select_labels
@@ -345,6 +347,6 @@ def replay_part(study: StudyDefinition, rows: list[dict[str, Any]] | None = None
         "replay": replay_section(classifiers, paper, labels, study, features, trust, seed, n_resamples,
                                  crowd_resamples, jobs, inputs, config.to_dict()),
         "label_dependence": label_dependence_section(classifiers, labels, study, features, trust, seed, n_resamples),
-        "reliability": reliability_section(paper, study, features),
+        "reliability": reliability_section(paper, study, features, setup=calibration),
     }
     return sections, reliability_pngs(sections["reliability"])

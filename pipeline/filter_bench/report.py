@@ -237,6 +237,10 @@ def figure_names(report: dict[str, Any]) -> list[str]:
     if len(sim["accuracy"]["accuracies"]) >= 1:
         names += ["accuracy.png", "auc_by_accuracy.png"]
     names.append("auc_by_teacher.png")
+    if "teach" in report:
+        names.append("teach.png")
+    if "reliability" in report:
+        names += ["reliability_simulation.png", "reliability_replay.png"]
     return names
 
 
@@ -246,7 +250,16 @@ def figures(report: dict[str, Any]) -> dict[str, bytes]:
 
     painters = {"accuracy.png": draw.accuracy_png, "auc_by_accuracy.png": draw.auc_by_accuracy_png,
                 "auc_by_teacher.png": draw.auc_by_teacher_png}
-    return {name: painters[name](report["simulation"]) for name in figure_names(report)}
+    drawn = {name: painters[name](report["simulation"]) for name in figure_names(report) if name in painters}
+    if "teach" in report:  # pipeline.filter_bench.teach and .replay draw their own sections
+        from pipeline.filter_bench.teach import teach_png
+
+        drawn["teach.png"] = teach_png(report["teach"])
+    if "reliability" in report:
+        from pipeline.filter_bench.replay import reliability_pngs
+
+        drawn.update(reliability_pngs(report["reliability"]))
+    return {name: drawn[name] for name in figure_names(report)}
 
 
 def write_report(report: dict[str, Any], out: str | Path, arrays: dict[str, np.ndarray] | None = None) -> list[Path]:
