@@ -176,6 +176,49 @@ def verdict(report: dict[str, Any]) -> list[str]:
             if most:
                 text += f"; for {_names(most)} it is most of it, so a count over all outputs mostly measures the classifier"
             lines.append(text + ".")
+    return lines + replay_verdict(report)
+
+
+def replay_verdict(report: dict[str, Any]) -> list[str]:
+    """The verdict's sentences on the replay, label dependence and teach sections, where they are
+    present (keys as :mod:`pipeline.filter_bench.replay` and :mod:`pipeline.filter_bench.teach` write
+    them): per ground truth, which filters' accuracy after filtering beats the best crowd baseline
+    (the lower end of its 95 % CI above the baseline's accuracy); how often flipping every answer
+    changes each filter's output; which filters' learners are told the newcomer's inverted answers
+    (the told accuracy's paired difference below 0, CI included) and which are not."""
+    lines = []
+    for truth, section in (report.get("replay") or {}).get("ground_truths", {}).items():
+        baselines = {m: b["accuracy"] for m, b in section["baselines"].items() if b.get("accuracy") is not None}
+        filters = {n: f for n, f in section["filters"].items() if f["accuracy_after"] is not None}
+        if not baselines or not filters:
+            continue
+        best = max(baselines, key=lambda m: baselines[m])
+        beating = [n for n, f in filters.items()
+                   if f["accuracy_after_ci95"][0] is not None and f["accuracy_after_ci95"][0] > baselines[best]]
+        top = max(filters, key=lambda n: filters[n]["accuracy_after"])
+        text = f"In the replay under the `{truth}` ground truth, the best crowd baseline is {best} ({baselines[best]:.1%}); "
+        text += (f"{_names(beating)} beat{'s' if len(beating) == 1 else ''} it (95% CI above)" if beating else
+                 f"no filter beats it (the best, `{top}`, reaches {filters[top]['accuracy_after']:.1%})")
+        lines.append(text + ".")
+    dependence = (report.get("label_dependence") or {}).get("replay", {})
+    shares = {n: d["share"] for n, d in dependence.items() if d.get("share") is not None}
+    if shares:
+        lines.append("Flipping every answer changes the sign of what the learner is told in " + ", ".join(
+            f"{share:.0%} of `{n}`'s outputs" for n, share in shares.items()) + " (replay).")
+    teach = (report.get("teach") or {}).get("filters", {})
+    told: list[str] = []
+    ignored: list[str] = []
+    for name, f in teach.items():
+        difference = f["inverted_rounds"]["told_accuracy_difference"]
+        high = difference["ci95"][1]
+        (told if high is not None and high < 0 else ignored).append(name)
+    if teach:
+        text = "In live teaching, a newcomer's inverted answers "
+        text += (f"reach the learner of {_names(told)} (what it is told gets less accurate)" if told else
+                 "reach no filter's learner")
+        if ignored:
+            text += f", not that of {_names(ignored)}"
+        lines.append(text + ".")
     return lines
 
 

@@ -191,3 +191,35 @@ def test_the_report_reads_only_its_numbers():
     changed = copy.deepcopy(sim)
     changed["simulation"]["feedback"][1]["spoken"]["accuracy"] = _share(0.46, 0.43, 0.49)
     assert verdict(sim) != verdict(changed) and verdict(sim) == verdict(copy.deepcopy(sim))
+
+
+def test_the_verdict_reads_the_replay_label_dependence_and_teach_sections():
+    report = _sim(FLAT_SPOKEN)
+    assert verdict(report) == verdict({**report, "replay": None})  # absent sections say nothing
+
+    def filters(accuracy, low):
+        return {"clear": {"accuracy_after": 0.59, "accuracy_after_ci95": [0.55, 0.62]},
+                "clear-bayes": {"accuracy_after": accuracy, "accuracy_after_ci95": [low, 0.75]}}
+
+    def with_replay(accuracy, low):
+        return {**report, "replay": {"ground_truths": {"manhattan": {
+            "baselines": {"majority": {"accuracy": 0.636}, "mace": {"accuracy": 0.583}},
+            "filters": filters(accuracy, low)}}}}
+
+    beaten = verdict(with_replay(0.70, 0.66))[-1]
+    assert "best crowd baseline is majority (63.6%)" in beaten and "`clear-bayes` beats it" in beaten
+    not_beaten = verdict(with_replay(0.64, 0.60))[-1]
+    assert "no filter beats it (the best, `clear-bayes`, reaches 64.0%)" in not_beaten
+    lines = verdict({**report, "label_dependence": {"replay": {"clear": {"share": 0.0}, "none": {"share": 1.0}}}})
+    assert "0% of `clear`'s outputs, 100% of `none`'s outputs" in lines[-1]
+
+    def teach(high):
+        difference = {"mean": -0.2, "ci95": [-0.3, high]}
+        return {**report, "teach": {"filters": {"clear": {"inverted_rounds": {"told_accuracy_difference": {
+            "mean": 0.0, "ci95": [-0.01, 0.01]}}}, "clear-gated": {"inverted_rounds": {
+                "told_accuracy_difference": difference}}}}}
+
+    assert verdict(teach(-0.1))[-1] == ("In live teaching, a newcomer's inverted answers reach the learner of "
+                                        "`clear-gated` (what it is told gets less accurate), not that of `clear`.")
+    assert verdict(teach(0.05))[-1] == "In live teaching, a newcomer's inverted answers reach no filter's learner, " \
+        "not that of `clear` and `clear-gated`."
