@@ -31,7 +31,6 @@ figures that, unlike CLEAR's accuracy, depend on what participants answered.
 from __future__ import annotations
 
 import functools
-import os
 import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -39,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.special import logsumexp
 
+from pipeline.experiment import default_jobs as default_jobs  # the crowd-kit refits use the sweep's
 from pipeline.stats import bootstrap_weights, joint_bootstrap_sums, nan_quantiles, ratio
 
 if TYPE_CHECKING:
@@ -69,11 +69,6 @@ CONFIDENCE = 0.95
 
 #: What a crowd-kit fit raises when its numerics break down on the data (reported, not raised).
 CROWD_KIT_FAILURES = (ValueError, ArithmeticError, IndexError, KeyError)
-
-
-def default_jobs() -> int:
-    """Worker processes for the crowd-kit refits when none are asked for: the cores this process may use."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def _interval(samples: np.ndarray) -> list[float | None]:

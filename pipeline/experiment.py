@@ -22,16 +22,16 @@ on visited pairs) is recorded beside it.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from pipeline.clear import CLEARConfig
-from pipeline.outputs import json_bytes, load_curves, npz_bytes, package_versions, write_atomic
+from pipeline.outputs import json_bytes, npz_bytes, package_versions, write_atomic
 from pipeline.placements import paper_placements, placement_label
 
 if TYPE_CHECKING:
@@ -370,6 +370,13 @@ def release_workers() -> None:
     get_reusable_executor().shutdown(wait=True)
 
 
+def default_jobs() -> int:
+    """Worker processes when none are asked for: the cores this process may use."""
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def check_parallel(jobs: int, backend: str) -> None:
     """Fail fast (ValueError, one line) on ``jobs`` < 1 or a backend that cannot be used."""
     if jobs < 1:
@@ -397,6 +404,7 @@ def run_sweep(
     on_total: Callable[[int], None] | None = None,
     algorithms: Sequence[Algorithm] | None = None,
     scheduler: str | None = None,
+    on_placement: Callable[[SweepResult], None] | None = None,
 ) -> SweepResult:
     """Run the whole sweep; the result does not depend on ``jobs`` or ``backend``.
 
@@ -406,8 +414,11 @@ def run_sweep(
     ``algorithms`` replaces ``config.algorithms`` (unique names), e.g. to run
     several CLEAR variants together; results are keyed by their names. ``scheduler``
     (with ``backend="dask"``): the address of the Dask scheduler to send the chunks to.
+    ``on_placement(part)`` is called as soon as every chunk of a placement is in, with that
+    placement's result alone (a config of that one placement), while the workers compute
+    the others: a caller can summarise and draw it there instead of after the sweep.
     """
-    (result,) = run_sweeps([config], jobs, backend, progress, on_total, algorithms, scheduler)
+    (result,) = run_sweeps([config], jobs, backend, progress, on_total, algorithms, scheduler, on_placement)
     return result
 
 
@@ -419,12 +430,14 @@ def run_sweeps(
     on_total: Callable[[int], None] | None = None,
     algorithms: Sequence[Algorithm] | None = None,
     scheduler: str | None = None,
+    on_placement: Callable[[SweepResult], None] | None = None,
 ) -> list[SweepResult]:
     """Several sweeps through one pool of workers: each result is :func:`run_sweep`'s of its config.
 
     The chunks of every sweep are sent to the workers together, so a benchmark of many
     sweeps (teachers, say) starts its workers once and keeps both busy to the end, instead
-    of idling at each sweep's last chunk. ``algorithms`` (if given) replaces every config's.
+    of idling at each sweep's last chunk. ``algorithms`` (if given) replaces every config's;
+    ``on_placement`` is :func:`run_sweep`'s, for every sweep's placements.
     """
     check_parallel(jobs, backend)
     if scheduler is not None and backend != "dask":
@@ -442,10 +455,18 @@ def run_sweeps(
         on_total(sum(len(algs) * c.runs * c.episodes * len(c.placements) for c, algs in zip(configs, chosen)))
 
     parts: dict[tuple[int, tuple[int, int], int], tuple[np.ndarray, np.ndarray]] = {}
+    waiting = {(c.sweep, c.placement): 0 for c in chunks}
+    for c in chunks:
+        waiting[(c.sweep, c.placement)] += 1
     for chunk, returns, counts in _parallel_results(configs, chunks, jobs, backend, scheduler):
         parts[(chunk.sweep, chunk.placement, chunk.first_run)] = (returns, counts)
         if progress is not None:
             progress(returns.size)
+        waiting[(chunk.sweep, chunk.placement)] -= 1
+        if on_placement is not None and not waiting[(chunk.sweep, chunk.placement)]:
+            alone = dataclasses.replace(configs[chunk.sweep], placements=(chunk.placement,))
+            on_placement(_sweep_result(alone, chosen[chunk.sweep], {
+                key[1:]: part for key, part in parts.items() if key[:2] == (chunk.sweep, chunk.placement)}))
     return [_sweep_result(config, algs, {key[1:]: part for key, part in parts.items() if key[0] == index})
             for index, (config, algs) in enumerate(zip(configs, chosen))]
 
@@ -529,84 +550,119 @@ def _cell_seed(root: int, placement: tuple[int, int], algorithm: str) -> int:
     return int(ss.generate_state(1)[0])
 
 
-def summarise(result: SweepResult, versions: dict[str, str] | None = None) -> dict[str, Any]:
-    """The content of summary.json: config, versions, per-cell AUC stats, per-placement tests.
+class PlacementOutputs(NamedTuple):
+    """What the outputs hold of one placement (:func:`placement_outputs`)."""
 
-    ``results`` has one entry per placement × algorithm; ``auc_mean`` is the
-    mean over runs of the trapezoid AUC and ``auc_ci95`` its 95% percentile
-    bootstrap CI (seeded from the sweep seed and the cell). ``placements`` has
-    the one-way ANOVA p across all algorithms and the Tukey HSD p of every pair.
+    results: list[dict[str, Any]]
+    """Its entries of summary.json's ``results``, one per algorithm."""
+    tests: dict[str, Any]
+    """Its entry of summary.json's ``placements`` (p*, ANOVA, Tukey HSD)."""
+    figure: bytes | None
+    """Its Fig. 4-style PNG (None: not drawn, as :func:`summarise` needs none)."""
+
+
+def placement_outputs(result: SweepResult, placement: tuple[int, int], figure: bool = True) -> PlacementOutputs:
+    """One placement's summary entries and (with ``figure``) its Fig. 4 PNG, from a result that
+    holds it: the whole sweep's, or the part :func:`run_sweep` gives ``on_placement``; the
+    same whichever.
+
+    Per algorithm: ``auc_mean``, the mean over runs of the trapezoid AUC, and ``auc_ci95``,
+    its 95% percentile bootstrap CI (seeded from the sweep seed and the cell); per
+    placement: the one-way ANOVA p across all algorithms and the Tukey HSD p of every pair.
     """
     from pipeline.stats import anova_p, auc, bootstrap_mean_ci, tukey_pairs
 
     config = result.config
     names = list(config.algorithms)
-    results, placements = [], []
-    for placement in config.placements:
-        aucs = {name: auc(result.returns[(placement, name)]) for name in names}
-        for name in names:
-            lo, hi = bootstrap_mean_ci(aucs[name], _cell_seed(config.seed, placement, name))
-            C = result.C[(placement, name)]
-            results.append(
-                {
-                    "placement": list(placement),
-                    "algorithm": name,
-                    "C": None if C is None else float(C),
-                    "runs": int(aucs[name].size),
-                    "auc_mean": float(aucs[name].mean()),
-                    "auc_ci95": [lo, hi],
-                    "p_star": result.p_star[placement],
-                    "feedback_accuracy": feedback_accuracy(result.feedback[(placement, name)]),
-                }
-            )
-        placements.append(
+    aucs = {name: auc(result.returns[(placement, name)]) for name in names}
+    results = []
+    for name in names:
+        lo, hi = bootstrap_mean_ci(aucs[name], _cell_seed(config.seed, placement, name))
+        C = result.C[(placement, name)]
+        results.append(
             {
                 "placement": list(placement),
-                "label": placement_label(placement, config.grid),
+                "algorithm": name,
+                "C": None if C is None else float(C),
+                "runs": int(aucs[name].size),
+                "auc_mean": float(aucs[name].mean()),
+                "auc_ci95": [lo, hi],
                 "p_star": result.p_star[placement],
-                "p_star_measured": {name: result.p_star_measured[(placement, name)] for name in names},
-                "anova_p": anova_p([aucs[n] for n in names]),
-                "tukey_hsd_p": tukey_pairs(aucs),
+                "feedback_accuracy": feedback_accuracy(result.feedback[(placement, name)]),
             }
         )
+    tests = {
+        "placement": list(placement),
+        "label": placement_label(placement, config.grid),
+        "p_star": result.p_star[placement],
+        "p_star_measured": {name: result.p_star_measured[(placement, name)] for name in names},
+        "anova_p": anova_p([aucs[n] for n in names]),
+        "tukey_hsd_p": tukey_pairs(aucs),
+    }
+    return PlacementOutputs(results, tests, _figure(result, placement) if figure else None)
+
+
+def _figure(result: SweepResult, placement: tuple[int, int]) -> bytes:
+    """The placement's Fig. 4-style PNG, drawn from the float64 arrays curves.npz saves (the
+    same values, so the same figure as one drawn from the saved file)."""
+    from pipeline.plots import learning_curves_png
+
+    config = result.config
+    legend = {
+        (f"ps-pstar (C = p* = {result.p_star[placement]:.3f})" if a == "ps-pstar" else a):
+            np.asarray(result.returns[(placement, a)], dtype=np.float64)
+        for a in config.algorithms
+    }
+    title = f"Distractor {placement_label(placement, config.grid)} = {placement}, {config.grid}x{config.grid}"
+    return learning_curves_png(legend, title)
+
+
+def summarise(result: SweepResult, versions: dict[str, str] | None = None) -> dict[str, Any]:
+    """The content of summary.json: config, versions, per-cell AUC stats, per-placement tests.
+
+    ``results`` has one entry per placement × algorithm and ``placements`` one per placement
+    (:func:`placement_outputs`).
+    """
+    return _summary(result, versions, [placement_outputs(result, p, figure=False) for p in result.config.placements])
+
+
+def _summary(result: SweepResult, versions: dict[str, str] | None, parts: list[PlacementOutputs]) -> dict[str, Any]:
     return {
-        "config": config.to_dict(),
+        "config": result.config.to_dict(),
         "versions": versions if versions is not None else package_versions(),
         "curves": "curves.npz: key '{x}_{y}_{algorithm}' -> float64 (runs, episodes) episode returns",
-        "results": results,
-        "placements": placements,
+        "results": [entry for part in parts for entry in part.results],
+        "placements": [part.tests for part in parts],
     }
 
 
-
-def write_outputs(result: SweepResult, out: str | Path, versions: dict[str, str] | None = None) -> dict[str, Any]:
+def write_outputs(result: SweepResult, out: str | Path, versions: dict[str, str] | None = None,
+                  prepared: Mapping[tuple[int, int], PlacementOutputs] | None = None) -> dict[str, Any]:
     """Write summary.json, table1.md, table1.csv, curves.npz and one fig4 PNG per placement.
 
+    ``prepared``: placements already summarised and drawn (:func:`placement_outputs`, e.g.
+    from :func:`run_sweep`'s ``on_placement`` while the sweep ran); the files are the same.
     Every file is written atomically; summary.json is written last, so its
     presence means the directory is complete. Returns the summary dict.
     """
     from pathlib import Path
 
-    from pipeline.plots import learning_curves_png
     from pipeline.tables import table1_csv, table1_markdown, table1_rows
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     config = result.config
-    summary = summarise(result, versions)
-    curves_path = out / "curves.npz"
+    done = prepared or {}
+    parts = [done[p] if p in done and done[p].figure is not None else placement_outputs(result, p)
+             for p in config.placements]
+    summary = _summary(result, versions, parts)
     write_atomic(
-        curves_path,
+        out / "curves.npz",
         npz_bytes({curve_key(p, a): result.returns[(p, a)] for p in config.placements for a in config.algorithms}),
     )
-    curves = load_curves(curves_path)  # plots read the saved arrays
-    for placement in config.placements:
-        legend = {
-            (f"ps-pstar (C = p* = {result.p_star[placement]:.3f})" if a == "ps-pstar" else a): curves[curve_key(placement, a)]
-            for a in config.algorithms
-        }
-        title = f"Distractor {placement_label(placement, config.grid)} = {placement}, {config.grid}x{config.grid}"
-        write_atomic(out / figure_name(placement), learning_curves_png(legend, title))
+    for placement, part in zip(config.placements, parts):
+        assert part.figure is not None  # drawn above
+        write_atomic(out / figure_name(placement), part.figure)
     rows = table1_rows(summary["results"], config.grid)
     write_atomic(out / "table1.md", table1_markdown(rows).encode())
     write_atomic(out / "table1.csv", table1_csv(rows).encode())

@@ -13,7 +13,7 @@ TOP_LEVEL_REPORT = Path(__file__).resolve().parents[2] / "FILTERS.md"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pipeline.baselines import default_jobs
+    from pipeline.experiment import default_jobs
     from pipeline.filter_bench.simulation import DEFAULT_ACCURACIES, DEFAULT_TEACHERS, SimulationConfig
     from pipeline.filters import FILTERS
 
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     from app.commands.simulate import progress_bar
 
     if args.jobs is None:
-        from pipeline.baselines import default_jobs
+        from pipeline.experiment import default_jobs
 
         args.jobs = default_jobs() if args.backend == "loky" else 1
     check_parallel(args.jobs, args.backend)

@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="root seed; the same seed gives identical files (default 0)")
     parser.add_argument("--out", default="results/simulate", help="output directory (default results/simulate)")
-    from pipeline.baselines import default_jobs
+    from pipeline.experiment import default_jobs
 
     parser.add_argument("--jobs", type=int, default=None,
                         help=f"parallel worker processes (default: with loky, the cores this process may use, {default_jobs()} "
@@ -133,7 +133,7 @@ def sweep_config_from(args: argparse.Namespace):
             raise ValueError(f"--scheduler is the address of a Dask scheduler; it cannot go with --backend {args.backend}")
         args.backend = "dask"
     if args.jobs is None:  # a cluster backend takes --jobs 1 as "every worker of the cluster"
-        from pipeline.baselines import default_jobs
+        from pipeline.experiment import default_jobs
 
         args.jobs = default_jobs() if args.backend == "loky" else 1
     check_parallel(args.jobs, args.backend)
@@ -177,20 +177,28 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from pipeline.experiment import run_sweep, write_outputs
+    from pipeline.experiment import PlacementOutputs, SweepResult, placement_outputs, run_sweep, write_outputs
     from pipeline.outputs import check_writable
     from pipeline.tables import table1_markdown, table1_rows
 
     config = sweep_config_from(args)
     out = Path(args.out)
     check_writable(out)  # before any compute
+    prepared: dict[tuple[int, int], PlacementOutputs] = {}
+
+    def summarise_placement(part: SweepResult) -> None:
+        # Each placement's statistics and figure while the workers compute the others: ~0.7 s
+        # each here, which would otherwise follow the sweep.
+        (placement,) = part.config.placements
+        prepared[placement] = placement_outputs(part, placement)
+
     on_total, progress, close = progress_bar("simulate")
     try:
         result = run_sweep(config, jobs=args.jobs, backend=args.backend, progress=progress, on_total=on_total,
-                           scheduler=args.scheduler)
+                           scheduler=args.scheduler, on_placement=summarise_placement)
     finally:
         close()
-    summary = write_outputs(result, out)
+    summary = write_outputs(result, out, prepared=prepared)
     sys.stdout.write(table1_markdown(table1_rows(summary["results"], config.grid)))
     print(f"wrote {out}/summary.json, table1.md, table1.csv, curves.npz and {len(config.placements)} fig4 PNGs")
     return 0

@@ -19,9 +19,11 @@ from pipeline.experiment import (
     feedback_tallies,
     curve_key,
     parse_algorithms,
+    placement_outputs,
     run_sweep,
     run_sweeps,
     summarise,
+    write_outputs,
 )
 from pipeline.outputs import check_writable, load_curves, npz_bytes, write_atomic
 from pipeline.placements import paper_placements, parse_placements, placement_label
@@ -203,6 +205,28 @@ def test_sweep_does_not_depend_on_jobs_chunks_or_the_other_cells():
         np.testing.assert_array_equal(returns, unchunked.returns[key])
     np.testing.assert_array_equal(serial.returns[((4, 3), "clear")], alone.returns[((4, 3), "clear")])
     assert serial.p_star_measured == parallel.p_star_measured
+
+
+def test_each_placement_summarised_during_the_sweep_writes_the_same_files(tmp_path):
+    # The CLI summarises and draws each placement while the workers compute the others
+    # (on_placement); the files must be those of summarising the whole result afterwards.
+    config = SweepConfig(placements=((0, 0), (4, 3)), **TINY)
+    prepared, seen = {}, []
+
+    def on_placement(part):
+        (placement,) = part.config.placements
+        seen.append(placement)
+        assert set(part.returns) == {(placement, a) for a in config.algorithms}
+        prepared[placement] = placement_outputs(part, placement)
+
+    result = run_sweep(config, on_placement=on_placement)
+    assert sorted(seen) == sorted(config.placements)  # once each, when its chunks are in
+    write_outputs(result, tmp_path / "during", versions={"numpy": "x"}, prepared=prepared)
+    write_outputs(result, tmp_path / "after", versions={"numpy": "x"})
+    names = sorted(p.name for p in (tmp_path / "after").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "during").iterdir()) and len(names) == 6
+    for name in names:
+        assert (tmp_path / "during" / name).read_bytes() == (tmp_path / "after" / name).read_bytes(), name
 
 
 def test_sweeps_in_one_pool_equal_separate_sweeps():
