@@ -98,3 +98,27 @@ def test_a_simulated_crowd_recovers_the_goal(plan):
     assert len(answers) == 80 and answers == simulate_selection(plan, lambda task: BoltzmannComparer(task, 3.0), 80, 0)
     scores = reward_scores(plan, answers)
     assert scores["goal_best"] and scores["pair_accuracy"] > 0.8
+
+
+def test_the_report_of_seeded_crowds_ranks_the_clips_and_its_reward_teaches(plan):
+    """compare-report on 160 answers of 20 comparers at 80 % accuracy, crowds of seeds 0-5 (the e2e test's size).
+
+    At this size the ranking is noisy and a learned reward can still mislead a 60-episode learner although
+    the goal is its best cell (seed 5: AUC -13 against 47.8 with no reward), so the claim is over the seeds.
+    """
+    from pipeline.compare_crowd import boltzmann_crowd
+    from pipeline.compare_report import compare_report
+
+    beta = boltzmann_crowd(plan, 1, 0.8, 0)[0].beta
+    rhos, taught = [], 0
+    for seed in range(6):
+        answers = simulate_selection(plan, lambda task: BoltzmannComparer(task, beta), 160, seed=seed)
+        trials = [{"role": "main", "choice": a.choice, "answer_id": i, "left": a.left.to_dict(),
+                   "right": a.right.to_dict(), "pseudonym": f"p{i % 20}", "expected": None}
+                  for i, a in enumerate(answers)]
+        report, _ = compare_report(plan, trials, steps=STUDY.steps_per_episode, episodes=60, runs=4, bootstrap=40)
+        assert report["reward"]["goal_above_every_other_cell"] and report["summary"]["comparisons"] == 160
+        rhos.append(report["ranking"]["spearman_bt_true"])
+        learning = report["learning"]["conditions"]
+        taught += learning["learned reward"]["auc_mean"] > learning["no reward"]["auc_mean"]
+    assert min(rhos) > 0 and np.mean(rhos) > 0.4 and taught >= 5
