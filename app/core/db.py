@@ -198,6 +198,8 @@ class WalCheckpointer:
         self.busy_restarts = 0
         self.truncations = 0
         self._start_empty()
+        # the pool's connections leave checkpoints to this thread too (an ORM COMMIT holds the writer lock)
+        event.listen(engine, "checkout", _leave_checkpoints_to_the_checkpointer)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sqlite-wal-checkpoint", daemon=True)
         self._thread.start()
@@ -229,6 +231,7 @@ class WalCheckpointer:
                 try:
                     if connection is None:  # opened here, so that a locked file at start-up is retried too
                         connection = open_sqlite_connection(self._engine, busy_timeout_ms=0)
+                        connection.execute("PRAGMA wal_autocheckpoint=0")  # _start_log_over's COMMIT: no copy
                         frame_bytes = connection.execute("PRAGMA page_size").fetchone()[0] + WAL_FRAME_HEADER
                     with traced("checkpoint_passive") as details:
                         _busy, log, done = connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
@@ -238,6 +241,9 @@ class WalCheckpointer:
                             self._cut(connection)
                     elif WAL_HEADER + log * frame_bytes > self._bound_bytes:
                         self._restart(connection)
+                    elif log == done > 1:  # all copied: the next writer would start the log over
+                        with write_lock(self._engine) or nullcontext():
+                            self._start_log_over(connection)
                     last = (log, done)
                 except sqlite3.OperationalError:  # busy or locked: try again next time
                     pass
@@ -269,6 +275,8 @@ class WalCheckpointer:
                 with lock:  # this process's writers wait here rather than in SQLite's busy handler
                     busy, details["log"], details["done"] = connection.execute(
                         "PRAGMA wal_checkpoint(RESTART)").fetchone()
+                    if not busy:
+                        self._start_log_over(connection)
             if not busy:
                 self.restarts += 1
                 return
@@ -278,6 +286,21 @@ class WalCheckpointer:
             delay = min(RESTART_RETRY_S * 2**attempt, self._interval_s)
             if time.monotonic() > deadline or self._stop.wait(delay):
                 return
+
+    @staticmethod
+    def _start_log_over(connection: sqlite3.Connection) -> None:
+        """Be the first writer after a checkpoint that copied the whole log, with the writer lock held.
+
+        That writer starts the log over from its beginning, and with synchronous=NORMAL it
+        fsyncs the new log header before its COMMIT returns. Left to the next writer, that
+        fsync would often be the event loop's (a label or session committed inline), and
+        the whole server would wait for the disk. Writing ``user_version`` back unchanged
+        is one page of log and changes nothing; with a reader still on the old log it is
+        just appended (SQLite starts over only when no reader needs the old frames).
+        """
+        with traced("log_start_over"):
+            version = connection.execute("PRAGMA user_version").fetchone()[0]
+            connection.execute(f"PRAGMA user_version={int(version)}")
 
     def _cut(self, connection: sqlite3.Connection) -> None:
         """TRUNCATE the log to 0 bytes under the writer lock, once: busy (a reader) means next time."""
@@ -291,6 +314,16 @@ class WalCheckpointer:
         self._stop.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout=10)
+
+
+def _leave_checkpoints_to_the_checkpointer(dbapi_connection, connection_record, _proxy) -> None:
+    """``wal_autocheckpoint=0`` on a pool connection, once: SQLite's own checkpoint in a COMMIT
+    (from 1,000 pages of log on) would copy pages and fsync with this process's writer lock held."""
+    if not connection_record.info.get("no_autocheckpoint"):
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA wal_autocheckpoint=0")
+        cursor.close()
+        connection_record.info["no_autocheckpoint"] = True
 
 
 def write_lock(engine: Engine | Connection) -> threading.Lock | None:

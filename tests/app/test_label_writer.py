@@ -269,3 +269,61 @@ def test_the_checkpointer_never_holds_the_writers_while_a_reader_is_on_the_log(t
         reader.close()
         writer.close()
         engine.dispose()
+
+
+def test_no_connection_of_the_server_checkpoints_in_a_commit(app):
+    """Only the checkpointer's thread checkpoints: a COMMIT on the label writer's or the pool's
+    connection that checkpointed (SQLite's default from 1,000 pages of log on) would copy pages
+    and fsync twice with the process's writer lock held, and every label would wait for it."""
+    engine = app.state.engine
+    writer = sqlite_store.sqlite_label_writer(engine)
+    assert writer._conn.execute("PRAGMA wal_autocheckpoint").fetchone()[0] == 0
+    assert writer._inline.execute("PRAGMA wal_autocheckpoint").fetchone()[0] == 0
+    with engine.connect() as first, engine.connect() as second:  # a connection the pool had, and a new one
+        for connection in (first, second):
+            assert connection.exec_driver_sql("PRAGMA wal_autocheckpoint").scalar() == 0
+
+
+def test_the_checkpointer_starts_the_log_over_before_the_next_writer_does(tmp_path):
+    """Once a checkpoint has copied the whole log, the first writer starts it over and, with
+    synchronous=NORMAL, fsyncs its new header before its COMMIT returns. The checkpointer writes
+    first after each checkpoint that copied everything (WalCheckpointer._start_log_over), so the label
+    committed next (on the event loop, say) only appends. A start-over changes the header's salts."""
+    from pathlib import Path
+
+    from app.core.db import WalCheckpointer, make_engine, open_sqlite_connection
+
+    db_path = tmp_path / "over.sqlite"
+    wal = Path(f"{db_path}-wal")
+    engine = make_engine(f"sqlite:///{db_path}")
+    writer, checkpointer = open_sqlite_connection(engine), open_sqlite_connection(engine)
+    for connection in (writer, checkpointer):
+        connection.execute("PRAGMA wal_autocheckpoint=0")
+    writer.execute("CREATE TABLE t (x BLOB)")
+
+    def salts() -> bytes:
+        return wal.read_bytes()[16:24]
+
+    def copy_all() -> None:
+        _busy, log, done = checkpointer.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+        assert log == done > 0
+
+    try:
+        writer.execute("INSERT INTO t VALUES (zeroblob(20000))")
+        copy_all()
+        before = salts()
+        writer.execute("INSERT INTO t VALUES (zeroblob(100))")  # left to it, the next writer starts over
+        assert salts() != before
+        copy_all()
+        before = salts()
+        WalCheckpointer._start_log_over(checkpointer)
+        started = salts()
+        assert started != before
+        writer.execute("INSERT INTO t VALUES (zeroblob(100))")  # after the checkpointer's: it appends
+        assert salts() == started
+        assert writer.execute("PRAGMA user_version").fetchone()[0] == 0  # written back unchanged
+        assert writer.execute("SELECT count(*) FROM t").fetchone()[0] == 3
+    finally:
+        writer.close()
+        checkpointer.close()
+        engine.dispose()

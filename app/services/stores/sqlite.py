@@ -302,6 +302,9 @@ class GroupCommitWriter(Generic[W]):
 
     def __init__(self, engine: Engine) -> None:
         self._conn = open_sqlite_connection(engine)  # autocommit mode: the writer issues BEGIN/COMMIT itself
+        # checkpoints are WalCheckpointer's: one run by a COMMIT here (SQLite's default once the log
+        # holds 1,000 pages) copies pages and fsyncs twice with the writer lock held, and every label waits
+        self._conn.execute("PRAGMA wal_autocheckpoint=0")
         self._lock = write_lock(engine) or threading.Lock()
         #: timestamps stored exactly as the ORM and the text() path store them
         timestamp_type = DateTime(timezone=True).dialect_impl(engine.dialect)
