@@ -117,8 +117,11 @@ def create_app(settings: Settings | None = None, *, study: StudyDefinition | Non
     app.add_middleware(SingleValuedHeadersMiddleware)
     app.add_middleware(DatabaseSlotsMiddleware, slots=pool_capacity(engine))
     app.add_middleware(SecurityHeadersMiddleware)
-    # the routers of every mode, then this mode's own: another mode's endpoints answer 404 here
-    for router in (study_routes.router, sessions.router, admin.router, export.router, *mode.routers):
+    # this mode's own routers, then those of every mode (another mode's endpoints answer 404 here).
+    # A request is matched against the routes in this order, each a regular expression, and the
+    # mode's first router holds its per-answer endpoint (a label, a teach answer, a comparison):
+    # first, it is found after one, not after 25 (no two routes of a mode overlap; tests/app/test_modes.py)
+    for router in (*mode.routers, sessions.router, study_routes.router, admin.router, export.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     app.mount("/media", StaticFiles(directory=media.directory), name="media")

@@ -220,3 +220,21 @@ def test_a_silent_teacher_is_refused_where_the_study_does_not_allow_not_sure():
                            teacher="skip:horizon=1")
     with pytest.raises(ValueError, match=r"teacher skip is silent on 15 analysed moves, and study 'clear-paper-6x6' does not allow"):
         run_crowd(options, load_study(default_study_path()))
+
+
+@pytest.mark.parametrize("served", ["client", "teach_client"], indirect=True)
+def test_no_two_routes_of_a_mode_match_one_request(served):
+    """app.main includes the mode's routers first (its per-answer endpoint is matched first), which
+    changes which route answers only where two routes could match one path and method."""
+    def flat(routes):
+        for route in routes:  # an included router keeps its routes under original_router
+            inner = getattr(route, "original_router", None)
+            yield from flat(inner.routes) if inner is not None else [route]
+
+    routes = [route for route in flat(served.app.routes) if getattr(route, "methods", None)]
+    assert len(routes) > 20
+    for route in routes:
+        concrete = re.sub(r"\{[^}]+\}", "1", route.path)
+        others = [other.path for other in routes if other is not route and other.methods & route.methods
+                  and other.path_regex.match(concrete)]
+        assert not others, (route.path, others)
