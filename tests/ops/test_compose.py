@@ -20,6 +20,7 @@ import pytest
 import yaml
 
 from app.cli import build_parser
+from app.core.config import Settings
 
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = Path(__file__).with_name("compose-spec") / "compose-spec.json"
@@ -100,6 +101,8 @@ def test_caddy_reads_the_production_caddyfile_as_automatic_https_for_the_domain(
     config = caddy_adapt(ROOT / "app" / "caddy" / "Caddyfile", {"DOMAIN": "study.example.org", "UPSTREAM": "app:8000"})
     (server,) = config["apps"]["http"]["servers"].values()
     assert server["listen"] == [":443"]
+    # below the app's own bound by room for the forwarded headers Caddy adds
+    assert server["max_header_bytes"] == 15 * 1024 and Settings.model_fields["MAX_HEADER_BYTES"].default - 15 * 1024 == 1024
     (route,) = server["routes"]
     assert route["match"] == [{"host": ["study.example.org"]}]
     handlers = [h for r in route["handle"][0]["routes"] for h in r["handle"]]
