@@ -34,6 +34,7 @@ attacker's CPU alone, without any connection to the server.
     .venv/bin/python -m bench.hostile_headers --hostile 1 1 1 --control
     .venv/bin/python -m bench.hostile_headers --hostile 1 --hostile-mbit 1000   # one 1 Gbit/s link
     .venv/bin/python -m bench.hostile_headers --hostile 1 --burst 17408         # 17 KiB, answer, again
+    .venv/bin/python -m bench.hostile_headers --hostile 1 1 1 --trace          # what each slow burst met
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ from pathlib import Path
 
 from app.core.stalls import STALL_TRACE_ENV
 from app.live_server import ONE_ADDRESS_CROWD, LiveServer
-from bench.server import measure_crowd, prepare
+from bench.server import measure_crowd, prepare, print_stalls, read_trace
 
 #: a label slower than this (ms) misses the target
 TARGET_P99_MS = 50.0
@@ -74,6 +75,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "reads the answer and closes (default 0: stream)")
     parser.add_argument("--control", action="store_true",
                         help="after each hostile run, a run with a busy loop of the attacker's CPU instead")
+    parser.add_argument("--trace", action="store_true",
+                        help="after each run, its slow steady labels (> 50 ms) in bursts, with the server's events "
+                             "during each burst (bench/server.py --trace's listing)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.concurrency < 1 or args.rounds < 1 or args.offered <= 0 or min(args.hostile) < 1 or args.hostile_mbit < 0:
@@ -217,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
             for hostile in [0, *args.hostile]:
                 r = run_once(server, args, hostile, next(seeds), trace_path)
                 print_row(r)
+                if args.trace:
+                    print_stalls(r, read_trace(trace_path))
                 if args.control and hostile:
                     print_row(run_once(server, args, 0, next(seeds), trace_path, burn_cores=r["attacker_cores"]))
     return 0
