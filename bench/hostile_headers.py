@@ -30,11 +30,20 @@ part of what the participants feel. Printed per run, to tell the two apart:
 busy loop using the same CPU as that run's attacker: what the participants feel from the
 attacker's CPU alone, without any connection to the server.
 
+``--paired`` adds, after each hostile run, a run with no attacker at all, and ends with a
+summary of the pairs, for the whole-run and the steady p99: in each arm, the runs that met the
+target, and the median of the paired differences (hostile minus none) with a distribution-free 95%
+interval (order statistics of the differences, by the binomial sign test). A machine whose
+speed varies from minute to minute (a shared virtual machine) moves both runs of a pair
+alike, so the difference is the attacker's own effect, where one arm alone mixes it with
+the machine's.
+
     .venv/bin/python -m bench.hostile_headers                     # 0, 1 and 4 hostile connections
     .venv/bin/python -m bench.hostile_headers --hostile 1 1 1 --control
     .venv/bin/python -m bench.hostile_headers --hostile 1 --hostile-mbit 1000   # one 1 Gbit/s link
     .venv/bin/python -m bench.hostile_headers --hostile 1 --burst 17408         # 17 KiB, answer, again
     .venv/bin/python -m bench.hostile_headers --hostile 1 1 1 --trace          # what each slow burst met
+    .venv/bin/python -m bench.hostile_headers --hostile 1 1 1 1 1 1 1 1 1 1 --paired   # the attacker's own effect
 """
 
 from __future__ import annotations
@@ -67,7 +76,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--offered", type=float, default=1000.0, help="labels/s they offer together (default 1000)")
     parser.add_argument("--rounds", type=int, default=2, help="sessions per participant slot (default 2)")
     parser.add_argument("--hostile", type=int, nargs="+", default=[1, 4],
-                        help="hostile connections of each run after the baseline (default 1 4)")
+                        help="hostile connections of each run after the baseline, 0 for a run with none (default 1 4)")
     parser.add_argument("--hostile-mbit", type=float, default=0.0,
                         help="pace each hostile client to this many Mbit/s (default 0: as fast as loopback takes it)")
     parser.add_argument("--burst", type=int, default=0, metavar="BYTES",
@@ -75,13 +84,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "reads the answer and closes (default 0: stream)")
     parser.add_argument("--control", action="store_true",
                         help="after each hostile run, a run with a busy loop of the attacker's CPU instead")
+    parser.add_argument("--paired", action="store_true",
+                        help="after each hostile run, a run with no attacker; then a summary of the pairs")
     parser.add_argument("--trace", action="store_true",
                         help="after each run, its slow steady labels (> 50 ms) in bursts, with the server's events "
                              "during each burst (bench/server.py --trace's listing)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.concurrency < 1 or args.rounds < 1 or args.offered <= 0 or min(args.hostile) < 1 or args.hostile_mbit < 0:
-        parser.error("--concurrency, --rounds, --offered and --hostile must be positive, --hostile-mbit not negative")
+    if args.concurrency < 1 or args.rounds < 1 or args.offered <= 0 or min(args.hostile) < 0 or args.hostile_mbit < 0:
+        parser.error("--concurrency, --rounds and --offered must be positive, --hostile and --hostile-mbit not negative")
     return args
 
 
@@ -218,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
                   "conn/s cores  MiB/s |  load")
             # each run's participants are new ones (measure_crowd's worker IDs include the seed)
             seeds = iter(range(args.seed, args.seed + 10**6, 10))
+            pairs: list[tuple[dict, dict]] = []
             for hostile in [0, *args.hostile]:
                 r = run_once(server, args, hostile, next(seeds), trace_path)
                 print_row(r)
@@ -225,7 +237,43 @@ def main(argv: list[str] | None = None) -> int:
                     print_stalls(r, read_trace(trace_path))
                 if args.control and hostile:
                     print_row(run_once(server, args, 0, next(seeds), trace_path, burn_cores=r["attacker_cores"]))
+                if args.paired and hostile:
+                    alone = run_once(server, args, 0, next(seeds), trace_path)
+                    print_row(alone)
+                    pairs.append((r, alone))
+            if pairs:
+                print_pairs(pairs)
     return 0
+
+
+def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float, float]:
+    """The median of ``values`` and a distribution-free interval for it: the order statistics
+    x(k) and x(n+1-k) with the largest k for which P(Binomial(n, 1/2) < k) <= (1 - level)/2
+    (the sign test's interval); the whole range when n is too small for one."""
+    from scipy.stats import binom
+
+    x = sorted(values)
+    n = len(x)
+    median = (x[(n - 1) // 2] + x[n // 2]) / 2
+    k = 0
+    while k + 1 <= n // 2 and binom.cdf(k, n, 0.5) <= (1 - level) / 2:
+        k += 1
+    if k == 0:
+        return median, x[0], x[-1]
+    return median, x[k - 1], x[n - k]
+
+
+def print_pairs(pairs: list[tuple[dict, dict]]) -> None:
+    """The summary of ``--paired``: each pair is (the hostile run, the run with no attacker after it)."""
+    n = len(pairs)
+    for key, part in (("p99_ms", "whole-run"), ("steady_p99_ms", "steady")):
+        hostile = [h[key] for h, _ in pairs]
+        alone = [a[key] for _, a in pairs]
+        median, low, high = median_interval([h - a for h, a in zip(hostile, alone)])
+        print(f"# {n} pairs, {part} p99: <= {TARGET_P99_MS:.0f} ms in {sum(v <= TARGET_P99_MS for v in hostile)} of {n} "
+              f"runs with the attacker, {sum(v <= TARGET_P99_MS for v in alone)} of {n} without (medians "
+              f"{median_interval(hostile)[0]:.1f} and {median_interval(alone)[0]:.1f} ms); the attacker's effect "
+              f"(hostile minus none, paired): median {median:+.1f} ms, 95% interval {low:+.1f} to {high:+.1f} ms")
 
 
 if __name__ == "__main__":
