@@ -54,6 +54,7 @@ import multiprocessing
 import os
 import secrets
 import socket
+import statistics
 import tempfile
 import threading
 import time
@@ -254,7 +255,7 @@ def median_interval(values: list[float], level: float = 0.95) -> tuple[float, fl
 
     x = sorted(values)
     n = len(x)
-    median = (x[(n - 1) // 2] + x[n // 2]) / 2
+    median = statistics.median(x)
     k = 0
     while k + 1 <= n // 2 and binom.cdf(k, n, 0.5) <= (1 - level) / 2:
         k += 1
@@ -272,7 +273,7 @@ def print_pairs(pairs: list[tuple[dict, dict]]) -> None:
         median, low, high = median_interval([h - a for h, a in zip(hostile, alone)])
         print(f"# {n} pairs, {part} p99: <= {TARGET_P99_MS:.0f} ms in {sum(v <= TARGET_P99_MS for v in hostile)} of {n} "
               f"runs with the attacker, {sum(v <= TARGET_P99_MS for v in alone)} of {n} without (medians "
-              f"{median_interval(hostile)[0]:.1f} and {median_interval(alone)[0]:.1f} ms); the attacker's effect "
+              f"{statistics.median(hostile):.1f} and {statistics.median(alone):.1f} ms); the attacker's effect "
               f"(hostile minus none, paired): median {median:+.1f} ms, 95% interval {low:+.1f} to {high:+.1f} ms")
 
 
