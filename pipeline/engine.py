@@ -31,7 +31,7 @@ import json
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from scipy.special import log_expit, logit
@@ -44,6 +44,9 @@ from pipeline.numpy_step import NumpyStep
 from pipeline.policy import feedback_log_probs
 from pipeline.task import ReachTask
 from pipeline.teacher import FEEDBACK_RATE, PaperTeacher, TeacherModel, TeacherTables, true_feedback
+
+if TYPE_CHECKING:
+    from pipeline.kernel import ClearArrays
 
 AGENT_KINDS = ("q", "ps", "clear")
 KERNELS = ("numba", "numpy")
@@ -214,6 +217,14 @@ class _ClearRows:
         self.by_state = np.empty((n_classes, n * task.n_states))
         self.by_action = np.empty((n_classes, task.n_actions, n))
         self.trained = np.zeros(n, dtype=bool)
+        # Per group, its model's α (one per row) and whether its log probabilities may be
+        # computed in the kernel (pipeline.kernel.nb_log_probs): the counts start at 0 and
+        # grow by e² times feature values, so with whole α and whole feature values every
+        # sum is of whole numbers and exact in any order.
+        self._alpha = [np.ascontiguousarray(model._alpha[:, 0, 0]) for _, _, model in self.groups]
+        self._fit_prior = [np.ascontiguousarray(model._fit_prior[:, 0]) for _, _, model in self.groups]
+        self.whole_counts = [bool(np.all(alpha == np.floor(alpha))) and (value is None or bool(np.all(value == np.floor(value))))
+                             for alpha, (_, value) in zip(self._alpha, self.samples)]
         self._refresh(task)
 
     def _refresh(self, task: ReachTask) -> None:
@@ -359,10 +370,39 @@ class _ClearRows:
                         self._ones if sample_value is None else sample_value, model.feature_count_,
                         model.class_count_)
         clear_update_best(returns, self.r_max, self.r_min, self.best_pairs, pairs, valid)
-        for (rows, features, model) in self.groups:
-            model.update_log_probs()
+        for g, (rows, features, model) in enumerate(self.groups):
+            self._update_log_probs(g)
             clear_tables(rows.start, features == "onehot", model.feature_log_prob_, model.class_log_prior_,
                          model.class_count_, task.grid, task.n_actions, self.by_state, self.by_action, self.trained)
+
+
+    def _update_log_probs(self, g: int) -> None:
+        """Group g's model's log probabilities from its counts: compiled where the sums are exact."""
+        model = self.groups[g][2]
+        if not self.whole_counts[g]:
+            model.update_log_probs()
+            return
+        from pipeline.kernel import nb_log_probs
+
+        nb_log_probs(model.feature_count_, model.class_count_, self._alpha[g], self._fit_prior[g],
+                     model.feature_log_prob_, model.class_log_prior_)
+        model._by_feature = None
+
+    def compiled_arrays(self, task: ReachTask) -> ClearArrays | None:
+        """The :class:`pipeline.kernel.ClearArrays` of :func:`pipeline.kernel.run_episodes`, which
+        ends CLEAR's episodes in the kernel: for one group whose sums are exact, else None."""
+        if len(self.groups) != 1 or not self.whole_counts[0]:
+            return None
+        from pipeline.kernel import ClearArrays
+
+        (_, features, model), (sample_feature, sample_value) = self.groups[0], self.samples[0]
+        model._by_feature = None  # the kernel rewrites the log probabilities in place
+        return ClearArrays(
+            r_max=self.r_max, r_min=self.r_min, best_pairs=self.best_pairs, skip_first=self.skip_first,
+            sample_feature=sample_feature, sample_value=self._ones if sample_value is None else sample_value,
+            feature_count=model.feature_count_, class_count=model.class_count_, alpha=self._alpha[0],
+            fit_prior=self._fit_prior[0], feature_log_prob=model.feature_log_prob_,
+            class_log_prior=model.class_log_prior_, one_hot=features == "onehot", grid=task.grid)
 
 
 class TaskArrays(NamedTuple):
@@ -419,6 +459,10 @@ def _aligned_zeros(shape: tuple[int, int]) -> np.ndarray:
     return buffer[skip:skip + size].reshape(shape)
 
 
+#: Random draws per block (8 MB): run_batch fills each row's next episodes' draws at once,
+#: and the compiled kernel runs a block's episodes in one call.
+DRAW_BLOCK_VALUES = 1 << 20
+
 #: Bytes of Q/V/Δ table per pass of the compiled kernel (run_batch splits larger batches):
 #: about the 2 MB of one core's L2 cache here. 15×15 with the paper's 7 learners gives
 #: passes of 10 runs, 22 % faster per run than one pass of 100 (bench/simulate.py notes).
@@ -464,6 +508,19 @@ def _stream(seed: int, run: int, stream_key: int, *child: int) -> np.random.Gene
         np.random.SeedSequence(int(seed), spawn_key=(int(run), stream_key, *child))))
 
 
+def _no_clear_arrays() -> ClearArrays:
+    """:func:`pipeline.kernel.run_episodes`' CLEAR arrays for a batch without CLEAR rows: empty, of the right types."""
+    from pipeline.kernel import ClearArrays
+
+    n_classes = len(CLEAR_CLASSES)
+    return ClearArrays(
+        r_max=np.zeros(0), r_min=np.zeros(0), best_pairs=np.zeros((0, 0), dtype=bool), skip_first=np.zeros(0, dtype=bool),
+        sample_feature=np.zeros((0, 3), dtype=np.intp), sample_value=np.zeros((0, 3)),
+        feature_count=np.zeros((0, n_classes, 0)), class_count=np.zeros((0, n_classes)), alpha=np.zeros(0),
+        fit_prior=np.zeros(0, dtype=bool), feature_log_prob=np.zeros((0, n_classes, 0)),
+        class_log_prior=np.zeros((0, n_classes)), one_hot=True, grid=0)
+
+
 def _same_for_all(values: np.ndarray) -> np.ndarray | float:
     """A scalar if every row has the same value (cheaper to broadcast, same bits), else the array."""
     return float(values[0]) if np.all(values == values[0]) else values
@@ -475,8 +532,9 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
               teacher: TeacherModel | None = None) -> BatchResult:
     """Run ``runs`` runs (numbered ``first_run`` ...) of every agent on ``task``, in lockstep.
 
-    ``progress``, if given, is called after every episode with the number of agent-episodes
-    just run (they add up to ``len(agents)·runs·episodes``). Deterministic given the
+    ``progress``, if given, is called after every episode, or after every block of episodes
+    that the compiled kernel runs in one call (:func:`pipeline.kernel.run_episodes`), with
+    the number of agent-episodes just run (they add up to ``len(agents)·runs·episodes``). Deterministic given the
     arguments; no global random state is used. ``kernel`` (:data:`KERNELS`) chooses how
     an episode is advanced. The two kernels give the same results; this is tested on
     small tasks and was checked on the paper's full sweep, where the files were
@@ -600,7 +658,7 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
     draws_per_episode = 1 + 2 * T
     # Blocks of about 8 MB: fewer first-touch page faults and a cache-friendlier copy
     # than one large block, at the cost of one more call per row and block.
-    block = max(1, min(episodes, (1 << 20) // (n_rows * draws_per_episode)))
+    block = max(1, min(episodes, DRAW_BLOCK_VALUES // (n_rows * draws_per_episode)))
     drawn = np.empty((n_rows, block * draws_per_episode))  # each row's stream, in order
 
     returns = np.zeros((n_rows, episodes))
@@ -636,7 +694,29 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
             spoken=spoken, spoken_agreeing=spoken_agreeing, filter_code=filter_code, filter_params=filter_params,
             filter_state=filter_state, trust=trust)
 
-    for episode in range(episodes):
+    # The compiled kernel runs a block of episodes in one call (pipeline.kernel.run_episodes)
+    # unless a row draws sampled predictions (their uniforms come from Python streams each
+    # episode) or CLEAR's end of episode needs numpy (several groups, or sums not exact).
+    clear_arrays = clear.compiled_arrays(task) if kernel == "numba" and clear is not None else None
+    if kernel == "numba" and not pred_streams and (clear is None or clear_arrays is not None):
+        from pipeline.kernel import run_episodes
+
+        row_tau[:] = tau
+        row_decay = np.broadcast_to(tau_decay, n_rows).astype(np.float64)
+        has_clear = clear_arrays is not None
+        if clear_arrays is None:  # typed placeholders: the kernel reads none of them
+            clear_arrays = _no_clear_arrays()
+        for first in range(0, episodes, block):
+            count = min(block, episodes - first)
+            for i, stream in enumerate(streams):
+                stream.random(out=drawn[i, :count * draws_per_episode])
+            run_episodes(first, count, episodes, row_decay, arrays, has_clear, clear_arrays)
+            if progress is not None:
+                progress(n_rows * count)
+        episodes_left = range(0)
+    else:
+        episodes_left = range(episodes)
+    for episode in episodes_left:
         b = episode % block
         if b == 0:
             count = min(block, episodes - episode)

@@ -16,8 +16,12 @@ episode and kept (:func:`_clear_predict`). ADD's value, which needs the predicti
 probability, is computed only for actions with Δ = 0 (:func:`_clear_add_log_pc`).
 :func:`clear_train` and :func:`clear_update_best` do CLEAR's end-of-episode labelling,
 counting and traj_m update. The counts are integer sums, so they are exact in any order.
-:func:`clear_tables` rebuilds the likelihood tables by the same sums as the numpy step. The
-log probabilities themselves stay in numpy, in the function the numpy step uses.
+:func:`clear_tables` rebuilds the likelihood tables by the same sums as the numpy step, and
+:func:`nb_log_probs` computes the log probabilities as the numpy step's function does, where
+the counts are whole numbers (α whole: the sums are exact in any order; else numpy does it).
+:func:`run_episodes` runs a block of episodes in one call: each episode, then the decay of
+τ, then (for one group of CLEAR rows) CLEAR's end of episode. Called episode by episode from
+Python, these calls spent about 13 % of a sweep chunk's time in their own overhead (BENCHMARKS.md).
 
 Both kernels are tested against the plain reference (:mod:`pipeline.reference`): from
 the same random numbers they give the same learning curves. They are also tested against
@@ -44,6 +48,65 @@ def _log_expit(x: float) -> float:
     if x < 0:
         return x - math.log1p(math.exp(x))
     return -math.log1p(math.exp(-x))
+
+
+#: Boltzmann weights exp(x) with x below this (e^-20 = 2.1e-9 of the largest weight, 1) are at
+#: first taken as 0, without evaluating exp (:func:`choose`).
+SKIP_BELOW = -20.0
+
+
+@njit(cache=True, nogil=True)
+def choice_margin(n_actions: int) -> float:  # pragma: no cover - compiled
+    """:func:`choose`'s margin, as a share of the total weight: 4·A·(e^SKIP_BELOW + 2^-50)."""
+    return 4.0 * n_actions * (math.exp(SKIP_BELOW) + 2.0 ** -50)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def choose(log_w: np.ndarray, top: float, u: float, cumulative: np.ndarray, margin: float) -> int:  # pragma: no cover - compiled
+    """The action :func:`pipeline.policy.sample_from_log_weights` draws with uniform ``u`` from
+    the log weights ``log_w - top`` (``log_w`` (A,), ``top`` its maximum): the number of cumulative
+    weights, the last excluded, that are <= u·total. ``cumulative`` (A,) is scratch; ``margin`` is
+    :func:`choice_margin`'s.
+
+    It first sums the weights with those below e^SKIP_BELOW taken as 0, which saves most of the
+    step's exp calls once a learner prefers some actions strongly. Each cumulative weight then
+    differs from the exact sum's by at most the skipped weights (< A·e^SKIP_BELOW) and the
+    additions' rounding (< 2A·2^-53 of the total), u·total by as much again and its own
+    rounding, all less than half the margin of the total (at least 1). So a choice whose
+    threshold u·total lies farther than the margin from the cumulative weights on both sides
+    is the exact one. The rest (about 10⁻⁶ of the steps, and any NaN) are redone with every
+    weight evaluated, in the reference's order: the same action, bit for bit, in every case.
+    """
+    n_actions = log_w.shape[0]
+    total = 0.0
+    for a in range(n_actions):
+        x = log_w[a] - top
+        if not x < SKIP_BELOW:
+            total += math.exp(x)
+        cumulative[a] = total
+    threshold = u * total
+    action = 0
+    for a in range(n_actions - 1):
+        action += cumulative[a] <= threshold
+    tolerance = margin * total
+    if ((action == 0 or threshold - cumulative[action - 1] > tolerance)
+            and (action == n_actions - 1 or cumulative[action] - threshold > tolerance)):
+        return action
+    return exact_choice(log_w, top, u, cumulative)
+
+
+@njit(cache=True, nogil=True)
+def exact_choice(log_w: np.ndarray, top: float, u: float, cumulative: np.ndarray) -> int:  # pragma: no cover - compiled
+    """:func:`choose` with every weight evaluated: the reference's sums, in its order."""
+    total = 0.0
+    for a in range(log_w.shape[0]):
+        total += math.exp(log_w[a] - top)
+        cumulative[a] = total
+    threshold = u * total
+    action = 0
+    for a in range(log_w.shape[0] - 1):
+        action += cumulative[a] <= threshold
+    return action
 
 
 #: The arrays and settings of one batch that :func:`run_episode` reads and writes, by name
@@ -103,6 +166,8 @@ def run_episode(episode: int, draw_offset: int, k: EpisodeArrays) -> None:  # pr
     n_steps = traj_actions.shape[0]
     n_starts = starts.shape[0]
     log_w = np.empty(n_actions)
+    cumulative = np.empty(n_actions)
+    skip_margin = choice_margin(n_actions)
     lpc = np.empty(n_actions)
     value_sign = np.zeros(n_actions, dtype=np.int64)  # sign of the value the learner is told, per action
     step_sign = np.zeros(n_actions, dtype=np.int64)  # CLEAR: sign(pred_s) per action at this step
@@ -127,11 +192,16 @@ def run_episode(episode: int, draw_offset: int, k: EpisodeArrays) -> None:  # pr
                 log_w[a] = (table[line, a] - v) / row_tau
             if told:
                 # Pr_p ∝ Pr_q·Pr_c in log space, each part shifted to a maximum of 0.
-                if i >= n_clear:
+                if i >= n_clear:  # Policy Shaping: told Δ, and counted here (every Δ ≠ 0 was spoken)
                     for a in range(n_actions):
                         d = delta32[line, delta_offset + a]
                         lpc[a] = log_pc_lookup[base + d]
-                        value_sign[a] = 1 if d > 0 else (-1 if d < 0 else 0)
+                        if d != 0 and active:
+                            right = (1 if d > 0 else -1) == truth[s * n_actions + a]
+                            row_passed += 1
+                            row_passed_agreeing += right
+                            row_spoken += 1
+                            row_spoken_agreeing += right
                 elif not clear_trained[i]:
                     for a in range(n_actions):
                         d = delta32[line, delta_offset + a] if keep_untrained[i] or arrival[i] else 0
@@ -183,14 +253,13 @@ def run_episode(episode: int, draw_offset: int, k: EpisodeArrays) -> None:  # pr
                                     add_by_division, logit_c[i])
                             lpc[a] = cached_log_pc0[slot]
                             value_sign[a] = cached_sign[slot] if add_scale[i] > 0 else 0
-                if active:
+                if active and i < n_clear:
                     for a in range(n_actions):
                         if value_sign[a] != 0:
                             right = value_sign[a] == truth[s * n_actions + a]
                             row_passed += 1
                             row_passed_agreeing += right
-                            # the teacher spoke about the pair (Policy Shaping is told only Δ ≠ 0)
-                            if i >= n_clear or delta32[line, delta_offset + a] != 0:
+                            if delta32[line, delta_offset + a] != 0:  # the teacher spoke about the pair
                                 row_spoken += 1
                                 row_spoken_agreeing += right
                 lpc_max = lpc[0]
@@ -204,18 +273,9 @@ def run_episode(episode: int, draw_offset: int, k: EpisodeArrays) -> None:  # pr
                 for a in range(n_actions):
                     log_w[a] += lpc[a] - lpc_max
                     told_max = max(told_max, log_w[a])
-                for a in range(n_actions):
-                    log_w[a] -= told_max
-            # Inverse-CDF sampling (policy.sample_from_log_weights): the number of
-            # cumulative weights, the last excluded, that are <= u·total.
-            total = 0.0
-            for a in range(n_actions):
-                total += math.exp(log_w[a])
-                log_w[a] = total
-            threshold = drawn[i, draw_offset + 1 + 2 * t] * total
-            action = 0
-            for a in range(n_actions - 1):
-                action += log_w[a] <= threshold
+            else:
+                told_max = 0.0  # (Q - V)/τ has maximum 0 already; x - 0.0 is x
+            action = choose(log_w, told_max, drawn[i, draw_offset + 1 + 2 * t], cumulative, skip_margin)
 
             pair = s * n_actions + action
             s_next = next_state[pair]
@@ -552,3 +612,66 @@ def clear_tables(first_row: int, one_hot: bool, feature_log_prob: np.ndarray, cl
                 else:
                     by_action[k, a, i] = a * feature_log_prob[g, k, 2]
 
+
+
+@njit(cache=True, nogil=True)
+def nb_log_probs(feature_count: np.ndarray, class_count: np.ndarray, alpha: np.ndarray, fit_prior: np.ndarray,
+                 feature_log_prob: np.ndarray, class_log_prior: np.ndarray) -> None:  # pragma: no cover - compiled
+    """:meth:`pipeline.nb.BatchedMultinomialNB.update_log_probs`, written into ``feature_log_prob``
+    ``(R, K, F)`` and ``class_log_prior`` ``(R, K)``, for counts and ``alpha`` ``(R,)`` that are
+    whole numbers (below 2^53): their sums are then exact in any order, so this gives numpy's
+    values wherever numpy's ``log`` is the C library's (it is on x86-64 without AVX-512).
+    ``fit_prior`` ``(R,)``: False gives every class -log K, as sklearn's uniform prior."""
+    n_models, n_classes, n_features = feature_count.shape
+    uniform = -math.log(n_classes)
+    for r in range(n_models):
+        a = alpha[r]
+        total = 0.0
+        for k in range(n_classes):
+            total += class_count[r, k]
+        log_total = math.log(total)  # log 0 = -inf: an untrained model's prior is NaN, as numpy's
+        for k in range(n_classes):
+            smoothed = 0.0
+            for f in range(n_features):
+                smoothed += feature_count[r, k, f] + a
+            log_smoothed = math.log(smoothed)
+            for f in range(n_features):
+                feature_log_prob[r, k, f] = math.log(feature_count[r, k, f] + a) - log_smoothed
+            class_log_prior[r, k] = (math.log(class_count[r, k]) - log_total) if fit_prior[r] else uniform
+
+
+#: CLEAR's end-of-episode state for :func:`run_episodes` when the batch's CLEAR rows form one
+#: group (one feature encoding): :class:`pipeline.engine._ClearRows`' arrays and its model's.
+ClearArrays = namedtuple("ClearArrays", [
+    "r_max", "r_min", "best_pairs", "skip_first", "sample_feature", "sample_value", "feature_count",
+    "class_count", "alpha", "fit_prior", "feature_log_prob", "class_log_prior", "one_hot", "grid",
+])
+
+
+@njit(cache=True, nogil=True)
+def run_episodes(first: int, count: int, episodes: int, tau_decay: np.ndarray, k: EpisodeArrays,
+                 has_clear: bool, c: ClearArrays) -> None:  # pragma: no cover - compiled
+    """Episodes ``first`` ... ``first + count - 1`` (from 0) of every row, one compiled call for
+    what :func:`pipeline.engine.run_batch` otherwise does episode by episode: :func:`run_episode`
+    on this block of draws (``k.drawn`` from column 0), the decay of each row's ``k.tau`` after it
+    (``tau_decay`` per row: the same product, so the same bits), and with ``has_clear`` CLEAR's
+    end of episode for its one group of rows: :func:`clear_train`, :func:`clear_update_best`,
+    :func:`nb_log_probs` and :func:`clear_tables`, in that order, as
+    :meth:`pipeline.engine._ClearRows.end_episode` calls them."""
+    draws = 1 + 2 * k.traj_actions.shape[0]
+    n_clear = k.n_clear
+    for b in range(count):
+        episode = first + b
+        run_episode(episode, b * draws, k)
+        for i in range(k.tau.shape[0]):
+            k.tau[i] = k.tau[i] * tau_decay[i]
+        if has_clear:
+            returns = k.returns[:n_clear, episode]
+            pairs = k.traj_pairs[:, :n_clear].T
+            valid = k.traj_valid[:, :n_clear].T
+            clear_train(episode + 1, episodes, 0, returns, c.r_max, c.r_min, c.best_pairs, c.skip_first, pairs, valid,
+                        c.sample_feature, c.sample_value, c.feature_count, c.class_count)
+            clear_update_best(returns, c.r_max, c.r_min, c.best_pairs, pairs, valid)
+            nb_log_probs(c.feature_count, c.class_count, c.alpha, c.fit_prior, c.feature_log_prob, c.class_log_prior)
+            clear_tables(0, c.one_hot, c.feature_log_prob, c.class_log_prior, c.class_count, c.grid, k.n_actions,
+                         k.by_state, k.by_action, k.clear_trained)

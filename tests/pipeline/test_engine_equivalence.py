@@ -335,7 +335,8 @@ def test_passes_over_consecutive_runs_give_the_same_results(monkeypatch):
     calls = []
     passes = run_batch(task, agents, 4, 25, SEED, kernel="numba", progress=calls.append)
     whole = run_batch(task, agents, 4, 25, SEED, kernel="numpy")
-    assert len(calls) == 4 * 25 and sum(calls) == len(agents) * 4 * 25  # one pass per run
+    # one pass per run: every call reports episodes of one run's rows
+    assert all(c % len(agents) == 0 and c <= len(agents) * 25 for c in calls) and sum(calls) == len(agents) * 4 * 25
     np.testing.assert_array_equal(passes.returns, whole.returns)
     np.testing.assert_array_equal(passes.feedback_given, whole.feedback_given)
     np.testing.assert_array_equal(passes.feedback_agreeing, whole.feedback_agreeing)
@@ -379,3 +380,63 @@ def test_a_missing_numba_is_one_clear_error(monkeypatch):
     with pytest.raises(ValueError, match="kernel 'numba' is not available .*use kernel 'numpy'"):
         run_batch(ReachTask(grid=3), [AgentSpec("q")], 1, 2, SEED, kernel="numba")
     assert run_batch(ReachTask(grid=3), [AgentSpec("q")], 1, 2, SEED, kernel="numpy").returns.shape == (1, 1, 2)
+
+
+def test_nb_log_probs_in_the_kernel_equal_numpys_bit_for_bit():
+    from pipeline.kernel import nb_log_probs
+    from pipeline.nb import BatchedMultinomialNB
+
+    rng = np.random.default_rng(4)
+    for fit_prior in (True, False, np.array([True, False, True, False])):
+        model = BatchedMultinomialNB(4, 39, alpha=np.array([1.0, 2.0, 1.0, 3.0]), fit_prior=fit_prior)
+        model.class_count_[:] = rng.integers(0, 5, model.class_count_.shape) * 562_500.0
+        model.class_count_[0] = 0.0  # untrained: NaN prior; the others with unseen classes: -inf
+        model.feature_count_[:] = rng.integers(0, 10**6, model.feature_count_.shape) * 9.0
+        model.update_log_probs()
+        feature_log_prob = np.full_like(model.feature_log_prob_, 7.0)
+        class_log_prior = np.full_like(model.class_log_prior_, 7.0)
+        nb_log_probs(model.feature_count_, model.class_count_, np.ascontiguousarray(model._alpha[:, 0, 0]),
+                     np.ascontiguousarray(model._fit_prior[:, 0]), feature_log_prob, class_log_prior)
+        np.testing.assert_array_equal(feature_log_prob, model.feature_log_prob_)
+        np.testing.assert_array_equal(class_log_prior, model.class_log_prior_)
+
+
+@pytest.mark.parametrize("agents, in_blocks", [
+    ([AgentSpec("q"), AgentSpec("ps", C=0.9), AgentSpec("clear")], True),  # one CLEAR group: its ends compiled too
+    ([AgentSpec("q"), AgentSpec("ps", C=0.25)], True),  # no CLEAR row
+    ([AgentSpec("clear", clear=CLEARConfig(features="raw", alpha=2.0, prior="uniform"))], True),
+    ([AgentSpec("clear", clear=CLEARConfig(alpha=0.5))], False),  # α not whole: numpy's log probabilities
+    ([AgentSpec("clear"), AgentSpec("clear", clear=CLEARConfig(features="raw"))], False),  # two groups
+    ([AgentSpec("clear", clear=CLEARConfig(prediction="sample"))], False),  # drawn from Python each episode
+], ids=["one-group", "no-clear", "raw", "fractional-alpha", "two-groups", "sampled"])
+def test_blocks_of_episodes_in_one_call_equal_episode_by_episode(agents, in_blocks, monkeypatch):
+    # pipeline.kernel.run_episodes runs a block of episodes (here forced to 7, so the last is
+    # short) in one call; the per-episode loop is the path it replaces, and the numpy kernel
+    # the independent check.
+    import pipeline.engine
+    import pipeline.kernel
+
+    task, runs = ReachTask(grid=5, distractor=(0, 4)), 3
+    monkeypatch.setattr(pipeline.engine, "DRAW_BLOCK_VALUES", len(agents) * runs * (1 + 2 * task.n_steps) * 7)
+    blocks, calls = [], []
+    compiled = pipeline.kernel.run_episodes
+    monkeypatch.setattr(pipeline.kernel, "run_episodes",
+                        lambda first, count, *rest: (blocks.append((first, count)), compiled(first, count, *rest))[1])
+    fast = run_batch(task, agents, runs, EPISODES, SEED, kernel="numba", progress=calls.append)
+    assert sum(calls) == len(agents) * runs * EPISODES
+    if in_blocks:
+        assert blocks == [(0, 7), (7, 7), (14, 7), (21, 7), (28, 2)] and len(calls) == 5
+    else:
+        assert not blocks and len(calls) == EPISODES
+    monkeypatch.setattr(pipeline.engine._ClearRows, "compiled_arrays", lambda self, task: None)
+    others = [run_batch(task, agents, runs, EPISODES, SEED, kernel="numpy")]
+    if any(a.kind == "clear" for a in agents):
+        others.append(run_batch(task, agents, runs, EPISODES, SEED, kernel="numba"))  # episode by episode
+    for other in others:
+        np.testing.assert_array_equal(fast.returns, other.returns)
+        for name in ("feedback_given", "feedback_agreeing", "passed", "passed_agreeing", "spoken", "spoken_agreeing"):
+            np.testing.assert_array_equal(getattr(fast, name), getattr(other, name))
+        assert fast.classifiers.keys() == other.classifiers.keys()
+        for i, model in other.classifiers.items():
+            np.testing.assert_array_equal(fast.classifiers[i].feature_count_, model.feature_count_)
+            np.testing.assert_array_equal(fast.classifiers[i].feature_log_prob_, model.feature_log_prob_)
