@@ -152,7 +152,7 @@ class _ClearRows:
     """
 
     def __init__(self, configs: list[CLEARConfig], task: ReachTask, logit_c: np.ndarray,
-                 kernel: str = "numpy") -> None:
+                 kernel: str = "numpy", *, episodes: int) -> None:
         n = len(configs)
         self.kernel = kernel
         self.groups: list[tuple[slice, str, BatchedMultinomialNB]] = []
@@ -219,12 +219,18 @@ class _ClearRows:
         self.trained = np.zeros(n, dtype=bool)
         # Per group, its model's α (one per row) and whether its log probabilities may be
         # computed in the kernel (pipeline.kernel.nb_log_probs): the counts start at 0 and
-        # grow by e² times feature values, so with whole α and whole feature values every
-        # sum is of whole numbers and exact in any order.
+        # grow by e² times feature values, so with whole α and whole feature values, and a
+        # class's smoothed total below 2^53 after ``episodes`` episodes, every sum is of
+        # whole numbers and exact in any order.
         self._alpha = [np.ascontiguousarray(model._alpha[:, 0, 0]) for _, _, model in self.groups]
         self._fit_prior = [np.ascontiguousarray(model._fit_prior[:, 0]) for _, _, model in self.groups]
-        self.whole_counts = [bool(np.all(alpha == np.floor(alpha))) and (value is None or bool(np.all(value == np.floor(value))))
-                             for alpha, (_, value) in zip(self._alpha, self.samples)]
+        squares = episodes * (episodes + 1) * (2 * episodes + 1) // 6  # Σ e² over the episodes
+        self.whole_counts: list[bool] = []
+        for alpha, (_, _, model), (_, feature_value) in zip(self._alpha, self.groups, self.samples):
+            largest = 1.0 if feature_value is None else float(np.max(feature_value, initial=0.0))
+            bound = 3 * largest * task.n_steps * squares + float(alpha.max()) * model.n_features
+            self.whole_counts.append(bool(np.all(alpha == np.floor(alpha))) and bound < 2.0 ** 53 and (
+                feature_value is None or bool(np.all(feature_value == np.floor(feature_value)))))
         self._refresh(task)
 
     def _refresh(self, task: ReachTask) -> None:
@@ -374,7 +380,6 @@ class _ClearRows:
             self._update_log_probs(g)
             clear_tables(rows.start, features == "onehot", model.feature_log_prob_, model.class_log_prior_,
                          model.class_count_, task.grid, task.n_actions, self.by_state, self.by_action, self.trained)
-
 
     def _update_log_probs(self, g: int) -> None:
         """Group g's model's log probabilities from its counts: compiled where the sums are exact."""
@@ -616,7 +621,7 @@ def run_batch(task: ReachTask, agents: Sequence[AgentSpec], runs: int, episodes:
                                      told_trusts[:, None]).ravel() if n_told else np.zeros(1)
     told_base = (told_index * (2 * max_delta + 1) + max_delta).astype(np.intp)
     clear = _ClearRows([spec.clear for spec in row_spec[:n_clear]], task, logit_c[:n_clear],
-                       kernel) if n_clear else None
+                       kernel, episodes=episodes) if n_clear else None
     if kernel == "numba":
         try:
             from pipeline.kernel import EpisodeArrays, run_episode

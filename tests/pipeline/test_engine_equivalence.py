@@ -353,7 +353,7 @@ def test_compiled_likelihood_tables_equal_the_numpy_ones_bit_for_bit():
 
     task = ReachTask(grid=6)
     configs = [CLEARConfig()] * 3 + [CLEARConfig(features="raw")] * 2
-    rows = _ClearRows(configs, task, np.full(len(configs), 1.386))
+    rows = _ClearRows(configs, task, np.full(len(configs), 1.386), episodes=750)
     rng = np.random.default_rng(3)
     for _, _, model in rows.groups:
         model.class_count_[:] = rng.integers(0, 4, model.class_count_.shape) * 100.0
@@ -440,3 +440,14 @@ def test_blocks_of_episodes_in_one_call_equal_episode_by_episode(agents, in_bloc
         for i, model in other.classifiers.items():
             np.testing.assert_array_equal(fast.classifiers[i].feature_count_, model.feature_count_)
             np.testing.assert_array_equal(fast.classifiers[i].feature_log_prob_, model.feature_log_prob_)
+
+
+def test_log_probabilities_are_compiled_only_while_every_sum_is_exact():
+    from pipeline.engine import _ClearRows
+
+    task, logit_c = ReachTask(grid=15), np.full(2, 1.386)
+    raw, onehot = CLEARConfig(features="raw"), CLEARConfig()
+    assert _ClearRows([onehot, raw], task, logit_c, "numba", episodes=750).whole_counts == [True, True]
+    # raw features up to 14, 30 steps, Σ e² over 30,000 episodes: past 2^53, so numpy sums them
+    assert _ClearRows([onehot, raw], task, logit_c, "numba", episodes=30_000).whole_counts == [True, False]
+    assert _ClearRows([CLEARConfig(alpha=0.5)], task, logit_c[:1], "numba", episodes=750).whole_counts == [False]
