@@ -74,8 +74,9 @@ def choose(log_w: np.ndarray, top: float, u: float, cumulative: np.ndarray, marg
     additions' rounding (< 2A·2^-53 of the total), u·total by as much again and its own
     rounding, all less than half the margin of the total (at least 1). So a choice whose
     threshold u·total lies farther than the margin from the cumulative weights on both sides
-    is the exact one. The rest (about 10⁻⁶ of the steps, and any NaN) are redone with every
-    weight evaluated, in the reference's order: the same action, bit for bit, in every case.
+    is the exact one. The rest (any NaN, and at most 2(A-1) margins' worth of u: 1.2·10⁻⁶ of the
+    steps for 9 actions; 65 of the default sweep's 94.5 M) are redone with every weight evaluated,
+    in the reference's order: the same action, bit for bit, in every case.
     """
     n_actions = log_w.shape[0]
     total = 0.0
