@@ -78,20 +78,11 @@ def choose(log_w: np.ndarray, top: float, u: float, cumulative: np.ndarray, marg
     steps for 9 actions; 65 of the default sweep's 94.5 M) are redone with every weight evaluated,
     in the reference's order: the same action, bit for bit, in every case.
     """
-    n_actions = log_w.shape[0]
-    total = 0.0
-    for a in range(n_actions):
-        x = log_w[a] - top
-        if not x < SKIP_BELOW:
-            total += math.exp(x)
-        cumulative[a] = total
-    threshold = u * total
-    action = 0
-    for a in range(n_actions - 1):
-        action += cumulative[a] <= threshold
-    tolerance = margin * total
+    action = _inverse_cdf(log_w, top, u, cumulative, SKIP_BELOW)
+    total = cumulative[-1]
+    threshold, tolerance = u * total, margin * total
     if ((action == 0 or threshold - cumulative[action - 1] > tolerance)
-            and (action == n_actions - 1 or cumulative[action] - threshold > tolerance)):
+            and (action == log_w.shape[0] - 1 or cumulative[action] - threshold > tolerance)):
         return action
     return exact_choice(log_w, top, u, cumulative)
 
@@ -99,9 +90,19 @@ def choose(log_w: np.ndarray, top: float, u: float, cumulative: np.ndarray, marg
 @njit(cache=True, nogil=True)
 def exact_choice(log_w: np.ndarray, top: float, u: float, cumulative: np.ndarray) -> int:  # pragma: no cover - compiled
     """:func:`choose` with every weight evaluated: the reference's sums, in its order."""
+    return _inverse_cdf(log_w, top, u, cumulative, -math.inf)  # nothing is below -inf: every exp is taken
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _inverse_cdf(log_w: np.ndarray, top: float, u: float, cumulative: np.ndarray,
+                 skip_below: float) -> int:  # pragma: no cover - compiled
+    """The number of cumulative weights exp(log_w - top), the last excluded, that are <= u·total,
+    with the weights whose log is below ``skip_below`` taken as 0; ``cumulative`` gets the sums."""
     total = 0.0
     for a in range(log_w.shape[0]):
-        total += math.exp(log_w[a] - top)
+        x = log_w[a] - top
+        if not x < skip_below:
+            total += math.exp(x)
         cumulative[a] = total
     threshold = u * total
     action = 0
@@ -612,7 +613,6 @@ def clear_tables(first_row: int, one_hot: bool, feature_log_prob: np.ndarray, cl
                     by_action[k, a, i] = feature_log_prob[g, k, 2 * grid + a]
                 else:
                     by_action[k, a, i] = a * feature_log_prob[g, k, 2]
-
 
 
 @njit(cache=True, nogil=True)
